@@ -1,0 +1,793 @@
+"""Batched MuJoCo environment for bimanual hand-tool-object reference tracking.
+
+    from env import Env
+    env = Env(task="spread_bread", hand="artimano", num_envs=64)
+    obs = env.reset()                                   # dict of batch-first torch tensors
+    obs, reward, terminated, truncated, info = env.step(torch.zeros(64, env.num_actions))
+
+What happens here, top to bottom:
+1. Scene assembly (MjSpec): a table, the right and left hand MJCF from hands/, the task's tool
+   (right hand) and object (left hand) with free joints, and one contact sensor per monitored
+   pair (every hand link with the tool and with the object, and tool with object).
+2. The physical graph, derived from the hands' MJCF body tree: bodies are nodes, parent-child
+   pairs are bone edges, depth below the palm is the anatomical level; tool and object nodes are
+   linked to both palms and to each other. Handed to the policy as plain arrays (`env.graph`).
+3. The reference: the task gives tool and object poses at 60 Hz and how each hand holds its part;
+   the wrists follow from the grasp offsets, and the finger angles come from closing the fingers
+   onto the part in simulation, plus a small pre-load. Every frame is checked for penetration
+   and the result is cached in .cache/.
+4. Stepping: all envs in MuJoCo's native threads (`mujoco.batch.Batch`), 4 substeps of 1/240 s
+   per 60 Hz control step. Actions are residuals on the reference PD targets: zeros replay it.
+5. Observations (per-token features with named layouts, node positions, contact matrix, a flat
+   vector for the MLP), the ManipTrans-style reward with every term in `info`, failure and
+   end-of-reference resets, divergence handling, and per-episode metrics E_t, E_r, E_j, E_ft, SR.
+No Python loop runs over envs or links in `reset`/`step`.
+"""
+import copy
+import hashlib
+import os
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+
+import tasks
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+HANDS = ("artimano",)
+SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
+FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+CACHE_DIR = os.path.join(HERE, ".cache")
+REFERENCE_VERSION = 3  # bump when the reference recipe changes: invalidates the cache
+
+# Physics and control
+PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
+SUBSTEPS = 4  # physics steps per control step (60 Hz)
+HAND_HOME = {"rh": (-0.10, -0.15, 0.20), "lh": (-0.10, 0.10, 0.20)}  # wrist slide origin (m)
+ACTION_SCALE_WRIST_POS = 0.02  # m per unit action
+ACTION_SCALE_WRIST_ROT = 0.10  # rad per unit action
+ACTION_SCALE_FINGER = 0.15  # rad per unit action
+
+# Reference synthesis
+CLOSE_SPEED = 0.02  # rad per frame while closing the fingers onto a part
+RELAX_FRAMES = 30  # frames of relaxing onto the surface after closing
+STALL = 0.05  # rad: a closing joint this far behind its command is held back by a contact
+PRELOAD_CHOICES = (0.15, 0.12, 0.09, 0.06, 0.03, 0.0)  # rad past contact, largest that fits
+MAX_PENETRATION = 0.005  # m: no hand link deeper than this into tool or object at any frame
+PRELOAD_PENETRATION = 0.004  # m: the pre-load keeps this margin under MAX_PENETRATION
+
+# Failure thresholds at the ManipTrans scale s = 0.7 (m, rad); checked after FAIL_GRACE steps
+FAIL_GRACE = 8
+FAIL_PART_POS = 0.02
+FAIL_PART_ROT = np.deg2rad(30.0)
+FAIL_TIP = {"thumb": 0.04, "index": 0.045, "middle": 0.05, "ring": 0.06, "pinky": 0.06}
+FAIL_PROXIMAL = 0.07  # level-1 links
+FAIL_OTHER = 0.08  # palm and level-2 links
+FAIL_NO_CONTACT_STEPS = 3  # a hand whose reference touches its part feels no force on it this long
+FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part counts as touching
+MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
+
+# Reward weights and sharpness (ManipTrans, distances in m, angles in rad)
+REWARD_TIP = {"thumb": (0.9, 100), "index": (0.8, 90), "middle": (0.75, 80), "ring": (0.6, 60), "pinky": (0.6, 60)}
+REWARD_WRIST_POS, REWARD_WRIST_ROT = (0.1, 40), (0.6, 1)
+REWARD_PROXIMAL, REWARD_OTHER = (0.5, 50), (0.3, 40)
+REWARD_WRIST_VEL = (0.1, 5)
+REWARD_PART_POS, REWARD_PART_ROT, REWARD_PART_VEL = (5.0, 80), (1.0, 3), (0.1, 5)
+CONTACT_REF_NEAR, CONTACT_REF_RAMP = 0.03, 0.01  # w_f = clamp((0.03 - d_ref) / 0.01, 0, 1)
+
+
+def _layout(*fields):
+    """Named feature layout: [(name, size)] -> ({name: slice}, total size)."""
+    slices, start = {}, 0
+    for name, size in fields:
+        slices[name] = slice(start, start + size)
+        start += size
+    return slices, start
+
+
+# ---------------------------------------------------------------------------------------------
+# Rotation helpers (numpy, batched over leading axes; quaternions are w, x, y, z)
+
+def quat_to_mat(q):
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def mat_to_quat(m):
+    quat = np.zeros(m.shape[:-2] + (4,))
+    for idx in np.ndindex(m.shape[:-2]):  # reference synthesis only, never per step
+        mujoco.mju_mat2Quat(quat[idx], m[idx].reshape(9))
+    return quat
+
+
+def rot6(m):
+    """(..., 3, 3) -> (..., 6): the first two columns, a continuous rotation feature."""
+    return np.concatenate([m[..., :, 0], m[..., :, 1]], -1)
+
+
+def rotvec(m):
+    """(..., 3, 3) rotation matrices -> (..., 3) axis * angle."""
+    cos = np.clip((np.trace(m, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    skew = np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1)
+    sin = np.sin(angle)[..., None]
+    scale = np.where(sin > 1e-6, angle[..., None] / (2 * np.maximum(sin, 1e-6)), 0.5)
+    return skew * scale
+
+
+def rot_angle(a, b):
+    """Geodesic angle between (..., 3, 3) rotations a and b."""
+    cos = (np.einsum("...ij,...ij->...", a, b) - 1) / 2
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def euler_xyz(m):
+    """(..., 3, 3) -> intrinsic x-y-z angles (..., 3): m = Rx(a) Ry(b) Rz(c), the wrist hinges."""
+    a = np.arctan2(-m[..., 1, 2], m[..., 2, 2])
+    b = np.arcsin(np.clip(m[..., 0, 2], -1.0, 1.0))
+    c = np.arctan2(-m[..., 0, 1], m[..., 0, 0])
+    return np.stack([a, b, c], -1)
+
+
+def pose_inv_mul(pose, offset):
+    """World pose of a frame F given the world pose of a part and the part's pose in F."""
+    r_part, r_off = quat_to_mat(pose[..., 3:]), quat_to_mat(np.asarray(offset[3:]))
+    r_frame = r_part @ r_off.T
+    return pose[..., :3] - np.einsum("...ij,j->...i", r_frame, np.asarray(offset[:3])), r_frame
+
+
+# ---------------------------------------------------------------------------------------------
+# 1. Scene assembly
+
+def hand_file(hand, side):
+    if hand not in HANDS:
+        raise ValueError(f"unknown hand '{hand}'; valid hands: {', '.join(HANDS)}")
+    return os.path.join(HERE, "hands", f"{hand}_{'right' if side == 'rh' else 'left'}.xml")
+
+
+def _merge_mjcf(scene, xml, pos):
+    """Append an MJCF document's defaults, bodies (under a frame at pos) and actuators to scene."""
+    part = ET.fromstring(xml)
+    for section in part:
+        if section.tag in ("compiler", "option", "size"):
+            continue  # the scene's own settings win
+        target = scene.find(section.tag)
+        if target is None:
+            target = ET.SubElement(scene, section.tag)
+        if section.tag == "worldbody":
+            target = ET.SubElement(target, "frame", pos=" ".join(map(str, pos)))
+        target.extend(list(section))
+
+
+SCENE_XML = f"""<mujoco model="physgraph_scene">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{PHYSICS_DT}" integrator="implicitfast" cone="elliptic"/>
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1"/>
+    <geom name="table" type="box" size="0.5 0.5 0.02" pos="0 0 -0.02" contype="2" conaffinity="3"
+          rgba="0.55 0.45 0.35 1"/>
+  </worldbody>
+</mujoco>"""
+
+
+def build_spec(task, hand, sensors=True):
+    """MjSpec of the whole scene: table, both hands, tool, object, contact sensors.
+
+    Hand geoms have contype 1 / conaffinity 2 (the hands never touch themselves or each other);
+    table, tool and object have contype 2 / conaffinity 3 (they touch the hands and each other).
+    """
+    scene = ET.fromstring(SCENE_XML)
+    for side in SIDES:
+        with open(hand_file(hand, side)) as f:
+            _merge_mjcf(scene, f.read(), HAND_HOME[side])
+    for xml in (task.tool_xml, task.object_xml):
+        _merge_mjcf(scene, xml, (0.0, 0.0, 0.0))
+    spec = mujoco.MjSpec.from_string(ET.tostring(scene, encoding="unicode"))
+    for name in (task.tool_name, task.object_name):
+        body = spec.body(name)
+        body.add_freejoint(name=f"{name}_free")
+        for geom in body.geoms:
+            geom.contype, geom.conaffinity, geom.condim = 2, 3, 4
+            geom.friction = [1.0, 0.01, 0.001]
+    if sensors:
+        for a, b in monitored_pairs(spec, task):
+            spec.add_sensor(name=f"contact_{a}_{b}", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                            objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
+                            reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b,
+                            intprm=[CONTACT_DATA_FOUND_FORCE, CONTACT_REDUCE_NETFORCE, 1])
+    return spec
+
+
+CONTACT_DATA_FOUND_FORCE = 3  # data="found force": 1 flag + 3 force values per sensor
+CONTACT_REDUCE_NETFORCE = 3  # reduce="netforce": the net force over all contacts of the pair
+CONTACT_SENSOR_DIM = 4
+LINK_NAME = re.compile(r"^(rh|lh)_(palm|thumb|index|middle|ring|pinky)(\d?)$")
+
+
+def hand_link_names(spec_or_model):
+    bodies = [b.name for b in spec_or_model.bodies] if isinstance(spec_or_model, mujoco.MjSpec) else \
+        [spec_or_model.body(i).name for i in range(spec_or_model.nbody)]
+    return [n for side in SIDES for n in bodies if LINK_NAME.match(n) and n.startswith(side)]
+
+
+def monitored_pairs(spec, task):
+    links = hand_link_names(spec)
+    return [(l, p) for p in (task.tool_name, task.object_name) for l in links] + [(task.tool_name, task.object_name)]
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. The physical graph, from the MJCF body tree
+
+def derive_graph(model, task):
+    """Plain-array description of the graph and the tokens; see physgraph.py for its use."""
+    links = hand_link_names(model)
+    names = links + [task.tool_name, task.object_name]
+    body_ids = np.array([model.body(n).id for n in names])
+    node_of_body = {int(b): i for i, b in enumerate(body_ids)}
+    edges, level, finger, side = [], [], [], []
+    for i, name in enumerate(links):
+        s, f, digit = LINK_NAME.match(name).groups()
+        parent = int(model.body_parentid[body_ids[i]])
+        depth, b = 0, int(body_ids[i])
+        while model.body(b).name != f"{s}_palm":  # depth below the palm = anatomical level
+            b, depth = int(model.body_parentid[b]), depth + 1
+        assert depth == (int(digit) if digit else 0), f"{name}: level {depth} disagrees with its name"
+        if parent in node_of_body:
+            edges.append((node_of_body[parent], i))
+        level.append(depth)
+        finger.append(FINGERS.index(f) if f != "palm" else -1)
+        side.append(SIDES.index(s))
+    tool, obj = len(links), len(links) + 1
+    palms = [names.index(f"{s}_palm") for s in SIDES]
+    edges += [(p, tool) for p in palms] + [(p, obj) for p in palms] + [(tool, obj)]
+    level += [-1, -1]
+    finger += [-1, -1]
+    side += [-1, -1]
+    # Tokens: per hand a state token (mapped to its palm node) then one token per link.
+    token_type_names = ["rh_state", "rh_link", "lh_state", "lh_link", "tool", "object"]
+    token_type, token_node = [], []
+    for k, s in enumerate(SIDES):
+        token_type.append(2 * k)
+        token_node.append(palms[k])
+        for i, n in enumerate(links):
+            if n.startswith(s):
+                token_type.append(2 * k + 1)
+                token_node.append(i)
+    token_type += [4, 5]
+    token_node += [tool, obj]
+    return {
+        "node_names": names, "bone_edges": np.array(edges, dtype=np.int64),
+        "node_finger": np.array(finger), "node_level": np.array(level), "node_side": np.array(side),
+        "token_type": np.array(token_type), "token_node": np.array(token_node),
+        "token_type_names": token_type_names, "body_ids": body_ids,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. The reference: grasps closed in simulation, wrists from the grasp offsets, cached
+
+@dataclass
+class HandJoints:
+    """Indices into qpos / ctrl of one hand's joints (actuator i drives joint i of the hand)."""
+    names: list  # joint names in actuator order
+    qpos: np.ndarray  # (J,) qpos addresses
+    dof: np.ndarray  # (J,) dof addresses
+    ctrl: np.ndarray  # (J,) actuator ids
+    wrist: np.ndarray  # (6,) positions within this hand's joints of the wrist x, y, z, rx, ry, rz
+    finger: np.ndarray  # (F,) positions within this hand's joints of the finger joints
+    lower: np.ndarray  # (J,) joint range
+    upper: np.ndarray
+
+
+def hand_joints(model, side):
+    acts = [i for i in range(model.nu) if model.actuator(i).name.startswith(side + "_")]
+    joints = [int(model.actuator_trnid[i, 0]) for i in acts]
+    names = [model.joint(j).name for j in joints]
+    wrist = np.array([names.index(f"{side}_wrist_{a}") for a in ("x", "y", "z", "rx", "ry", "rz")])
+    return HandJoints(names, model.jnt_qposadr[joints].copy(), model.jnt_dofadr[joints].copy(), np.array(acts),
+                      wrist, np.array([k for k in range(len(names)) if k not in wrist]),
+                      model.jnt_range[joints, 0].copy(), model.jnt_range[joints, 1].copy())
+
+
+FLEXION_SUFFIXES = ("_mcp", "_pip", "_dip", "_ip", "_cmc_flex")
+
+
+def _closing_target(name, hj_lower, hj_upper, task):
+    for suffix, value in task.close.items():
+        if name.endswith(suffix):
+            return value
+    if name.endswith(FLEXION_SUFFIXES):
+        return hj_upper
+    if name.endswith("_cmc_abd"):
+        return 0.6
+    return 0.0
+
+
+def _part_qpos(model, name):
+    return model.jnt_qposadr[model.body(name).jntadr[0]]
+
+
+def _hand_part_penetration(model, data, hand_bodies, part_bodies):
+    """Deepest penetration (m, >= 0) between any hand body and any part body in data.contact."""
+    deepest = 0.0
+    for c in data.contact[: data.ncon] if data.ncon else []:
+        b1, b2 = model.geom_bodyid[c.geom[0]], model.geom_bodyid[c.geom[1]]
+        if (b1 in hand_bodies and b2 in part_bodies) or (b2 in hand_bodies and b1 in part_bodies):
+            deepest = max(deepest, -c.dist)
+    return deepest
+
+
+def close_grasp(model, side, part, part_pose_in_palm, task):
+    """Close one hand's fingers onto a part held fixed in its palm frame; returns finger angles."""
+    model = _copy_without_gravity(model)
+    data = mujoco.MjData(model)
+    hj = hand_joints(model, side)
+    finger_names = [hj.names[k] for k in hj.finger]
+    target = np.array([_closing_target(n, hj.lower[k], hj.upper[k], task) for n, k in zip(finger_names, hj.finger)])
+    # Part at its grasp offset from the palm at the wrist's home pose; other part out of the way.
+    home = np.array(HAND_HOME[side])
+    part_adr = _part_qpos(model, part)
+    other = task.object_name if part == task.tool_name else task.tool_name
+    data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
+    part_q = np.concatenate([home + part_pose_in_palm[:3], part_pose_in_palm[3:]])
+    part_dof = model.body(part).dofadr[0]
+
+    def hold_step():  # one physics step with the part pinned in place
+        data.qpos[part_adr: part_adr + 7] = part_q
+        data.qvel[part_dof: part_dof + 6] = 0.0
+        mujoco.mj_step(model, data)
+
+    # Joint k stops when its own link touches the part, or when it stalls behind its command.
+    joint_body = model.jnt_bodyid[[model.joint(n).id for n in finger_names]]
+    part_body = model.body(part).id
+    ctrl = np.zeros(len(finger_names))
+    moving = np.ones(len(finger_names), bool)
+    touched = np.zeros(len(finger_names), bool)
+    for _ in range(int(3 * tasks.FPS)):
+        ctrl = np.where(moving, ctrl + np.clip(target - ctrl, -CLOSE_SPEED, CLOSE_SPEED), ctrl)
+        data.ctrl[hj.ctrl[hj.finger]] = ctrl
+        for _ in range(SUBSTEPS):
+            hold_step()
+        contact_bodies = {int(model.geom_bodyid[g]) for c in data.contact[: data.ncon] for g in c.geom
+                          if part_body in (model.geom_bodyid[c.geom[0]], model.geom_bodyid[c.geom[1]])}
+        q = data.qpos[hj.qpos[hj.finger]]
+        hit = np.array([int(b) in contact_bodies for b in joint_body])  # the joint's own link touches
+        stalled = np.abs(ctrl - q) > STALL  # a link further out touches and holds the joint back
+        touched |= (hit | stalled) & moving
+        moving &= ~hit & ~stalled & (np.abs(target - ctrl) > 1e-9)
+        if not moving.any():
+            break
+    # Relax: command the angles reached, so that contacts push the links out to the surface.
+    for _ in range(RELAX_FRAMES * SUBSTEPS):
+        data.ctrl[hj.ctrl[hj.finger]] = data.qpos[hj.qpos[hj.finger]]
+        hold_step()
+    q_contact = data.qpos[hj.qpos[hj.finger]].copy()
+    flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
+    return q_contact, touched & flexion, finger_names
+
+
+def _copy_without_gravity(model):
+    weightless = copy.deepcopy(model)
+    weightless.opt.gravity[:] = 0.0
+    return weightless
+
+
+def _hand_state_qpos(model, hjs, ref, frame):
+    """qpos of a full scene placed at reference frame `frame`."""
+    qpos = model.qpos0.copy()
+    for hj, side in zip(hjs, SIDES):
+        qpos[hj.qpos] = ref["ctrl"][frame][hj.ctrl]
+    for name, key in ((ref["tool_name"], "tool_pose"), (ref["object_name"], "object_pose")):
+        adr = _part_qpos(model, name)
+        qpos[adr: adr + 7] = ref[key][frame]
+    return qpos
+
+
+def synthesise_reference(task, hand):
+    """The full reference of a task for a hand: a dict of arrays (see `load_reference`)."""
+    model = build_spec(task, hand, sensors=False).compile()
+    hjs = [hand_joints(model, s) for s in SIDES]
+    times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
+    motion = task.motion(times)
+    ref = {"tool_pose": motion["tool_pose"], "object_pose": motion["object_pose"],
+           "tool_name": task.tool_name, "object_name": task.object_name}
+    ctrl = np.zeros((len(times), model.nu))
+    data = mujoco.MjData(model)
+    links = hand_link_names(model)
+    part_of_side = {"rh": (task.tool_name, task.tool_in_palm, "tool_pose"),
+                    "lh": (task.object_name, task.object_in_palm, "object_pose")}
+    preload_log = {}
+    for hj, side in zip(hjs, SIDES):
+        part, in_palm, key = part_of_side[side]
+        q_contact, squeezable, finger_names = close_grasp(model, side, part, np.array(in_palm, float), task)
+        wrist_pos, wrist_mat = pose_inv_mul(ref[key], in_palm)
+        euler = np.unwrap(euler_xyz(wrist_mat), axis=0)
+        ctrl[:, hj.ctrl[hj.wrist[:3]]] = wrist_pos - np.array(HAND_HOME[side])
+        ctrl[:, hj.ctrl[hj.wrist[3:]]] = euler
+        # Pre-load: the largest squeeze past contact whose kinematic penetration stays in bounds.
+        hand_bodies = {model.body(n).id for n in links if n.startswith(side)}
+        part_bodies = {model.body(part).id}
+        for squeeze in PRELOAD_CHOICES:
+            q = np.clip(q_contact + squeeze * squeezable, hj.lower[hj.finger], hj.upper[hj.finger])
+            ctrl[:, hj.ctrl[hj.finger]] = q
+            data.qpos[:] = _hand_state_qpos(model, hjs, {**ref, "ctrl": ctrl}, 0)
+            mujoco.mj_forward(model, data)
+            if _hand_part_penetration(model, data, hand_bodies, part_bodies) <= PRELOAD_PENETRATION:
+                break
+        preload_log[side] = (squeeze, int(squeezable.sum()))
+    ref["ctrl"] = ctrl
+    # Forward kinematics of every frame: link and fingertip positions, palms, penetration check.
+    node_ids = [model.body(n).id for n in links]
+    tip_sites = [model.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS]
+    hand_all = {model.body(n).id for n in links}
+    part_all = {model.body(task.tool_name).id, model.body(task.object_name).id}
+    link_pos, link_mat, tip_pos, tip_dist, deepest = [], [], [], [], []
+    tip_geoms = [[model.body(f"{s}_{f}3").geomadr[0] for f in FINGERS] for s in SIDES]
+    part_geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(p).id]
+                  for p in (task.tool_name, task.object_name)]
+    for frame in range(len(times)):
+        data.qpos[:] = _hand_state_qpos(model, hjs, ref, frame)
+        mujoco.mj_forward(model, data)
+        link_pos.append(data.xpos[node_ids].copy())
+        link_mat.append(data.xmat[node_ids].reshape(-1, 3, 3).copy())
+        tip_pos.append(data.site_xpos[tip_sites].copy())
+        deepest.append(_hand_part_penetration(model, data, hand_all, part_all))
+        dist = [[min(mujoco.mj_geomDistance(model, data, tg, pg, 0.1, None) for pg in part_geoms[k])
+                 for tg in tip_geoms[k]] for k in range(2)]
+        tip_dist.append(np.array(dist).reshape(-1))
+    deepest = np.array(deepest)
+    if deepest.max() > MAX_PENETRATION:
+        raise RuntimeError(f"reference of {task.name}/{hand}: a hand link is {1000 * deepest.max():.1f} mm inside "
+                           f"the tool or object at frame {int(deepest.argmax())} (limit {1000 * MAX_PENETRATION:.0f} mm)")
+    ref.update(link_pos=np.array(link_pos), link_mat=np.array(link_mat), tip_pos=np.array(tip_pos),
+               tip_dist=np.array(tip_dist), max_penetration=deepest.max(),
+               preload=np.array([preload_log[s][0] for s in SIDES]))
+    return ref
+
+
+def load_reference(task, hand):
+    """The cached reference (synthesised on first use; the cache key hashes its inputs)."""
+    key = hashlib.sha1()
+    for path in (os.path.join(HERE, "tasks", f"{task.name}.py"), hand_file(hand, "rh"), hand_file(hand, "lh")):
+        with open(path, "rb") as f:
+            key.update(f.read())
+    key.update(str(REFERENCE_VERSION).encode())
+    path = os.path.join(CACHE_DIR, f"{task.name}_{hand}_{key.hexdigest()[:12]}.npz")
+    if os.path.exists(path):
+        with np.load(path) as f:
+            return {k: (str(f[k]) if f[k].dtype.kind == "U" else f[k]) for k in f.files}
+    ref = synthesise_reference(task, hand)
+    os.makedirs(CACHE_DIR, exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp.npz"
+    np.savez(tmp, **ref)
+    os.replace(tmp, path)
+    return ref
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. The batched environment
+
+def link_layout():
+    """Per-link token features (all in the link's own wrist frame unless noted)."""
+    return _layout(("pos_in_wrist", 3), ("rot_in_wrist", 6), ("lin_vel", 3), ("ref_pos_delta", 3),
+                   ("contact", 1), ("contact_force", 1))
+
+
+def state_layout(num_joints):
+    """Per-hand state token: wrist pose and velocity (world), joints, reference deltas."""
+    return _layout(("wrist_pos", 3), ("wrist_rot", 6), ("wrist_lin_vel", 3), ("wrist_ang_vel", 3),
+                   ("joint_pos", num_joints), ("joint_cos", num_joints), ("joint_sin", num_joints),
+                   ("joint_vel", num_joints), ("ref_wrist_pos_delta", 3), ("ref_wrist_rot_delta", 3),
+                   ("ref_joint_delta", num_joints))
+
+
+def part_layout():
+    """Tool and object tokens: pose in each wrist frame, velocity, reference pose delta (world)."""
+    return _layout(("pos_in_right_wrist", 3), ("rot_in_right_wrist", 6), ("pos_in_left_wrist", 3),
+                   ("rot_in_left_wrist", 6), ("lin_vel", 3), ("ang_vel", 3), ("ref_pos_delta", 3),
+                   ("ref_rot_delta", 3))
+
+
+class Env:
+    """num_envs copies of one task scene, stepped together; see the module docstring."""
+
+    def __init__(self, task="spread_bread", hand="artimano", num_envs=64, seed=0, device="cpu",
+                 random_start=True, nthread=None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        self.task = tasks.get(task) if isinstance(task, str) else task
+        self.hand, self.num_envs, self.device = hand, num_envs, torch.device(device)
+        self.random_start = random_start  # start episodes at random reference frames (else frame 0)
+        self.rng = np.random.default_rng(seed)
+        self.ref = load_reference(self.task, hand)
+        spec = build_spec(self.task, hand)
+        self.model = spec.compile()
+        self.graph = derive_graph(self.model, self.task)
+        self.num_frames = len(self.ref["ctrl"])
+        self.batch = mujoco.batch.Batch(self.model, num_envs, nthread=nthread or min(2, os.cpu_count()),
+                                        persistent=True)
+        self._qpos, self._qvel = self.batch.bind("qpos"), self.batch.bind("qvel")
+        self._ctrl = self.batch.bind("ctrl")
+        self._xpos, self._xmat = self.batch.bind("xpos"), self.batch.bind("xmat")
+        self._sensordata, self._site_xpos = self.batch.bind("sensordata"), self.batch.bind("site_xpos")
+        self._index_model()
+        self.num_actions = self.model.nu
+        self.frame = np.zeros(num_envs, dtype=np.int64)  # reference frame each env is at
+        self.steps = np.zeros(num_envs, dtype=np.int64)  # control steps since its reset
+        self.diverged_total = 0
+
+    # -- indices, computed once --------------------------------------------------------------
+    def _index_model(self):
+        m, g, task = self.model, self.graph, self.task
+        self.hjs = [hand_joints(m, s) for s in SIDES]
+        names = g["node_names"]
+        self.node_body = g["body_ids"]  # (N,)
+        self.num_links = len(names) - 2
+        self.link_side = g["node_side"][: self.num_links]  # (L,)
+        self.palm_node = np.array([names.index(f"{s}_palm") for s in SIDES])
+        self.part_body = np.array([m.body(task.tool_name).id, m.body(task.object_name).id])
+        self.part_qpos = np.array([_part_qpos(m, n) for n in (task.tool_name, task.object_name)])
+        self.part_dof = np.array([m.body(n).dofadr[0] for n in (task.tool_name, task.object_name)])
+        self.tip_site = np.array([m.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS])  # (10,)
+        self.tip_node = np.array([names.index(f"{s}_{f}3") for s in SIDES for f in FINGERS])
+        level = g["node_level"][: self.num_links]
+        self.proximal = level == 1
+        self.other = (level == 0) | (level == 2)
+        # Contact sensors: sensor k watches nodes (pair_a[k], pair_b[k]).
+        pairs = monitored_pairs(m, task)
+        self.pair_a = np.array([names.index(a) for a, _ in pairs])
+        self.pair_b = np.array([names.index(b) for _, b in pairs])
+        self.sensor_adr = np.array([m.sensor_adr[m.sensor(f"contact_{a}_{b}").id] for a, b in pairs])
+        # Sensor -> link incidence (K, L): contact flag and force per hand link.
+        self.sensor_link = np.zeros((len(pairs), self.num_links))
+        hand_pairs = self.pair_a < self.num_links
+        self.sensor_link[np.nonzero(hand_pairs)[0], self.pair_a[hand_pairs]] = 1.0
+        # Each fingertip's sensor with its own hand's part (right: tool, left: object).
+        part_node = np.where(np.arange(10) < 5, self.num_links, self.num_links + 1)
+        self.tip_sensor = np.array([np.nonzero((self.pair_a == n) & (self.pair_b == p))[0][0]
+                                    for n, p in zip(self.tip_node, part_node)])
+        self.action_scale = np.zeros(m.nu)
+        for hj in self.hjs:
+            self.action_scale[hj.ctrl[hj.wrist[:3]]] = ACTION_SCALE_WRIST_POS
+            self.action_scale[hj.ctrl[hj.wrist[3:]]] = ACTION_SCALE_WRIST_ROT
+            self.action_scale[hj.ctrl[hj.finger]] = ACTION_SCALE_FINGER
+        self.num_joints = len(self.hjs[0].finger)
+        self.link_slices, link_dim = link_layout()
+        self.state_slices, state_dim = state_layout(len(self.hjs[0].names))
+        self.part_slices, part_dim = part_layout()
+        type_dim = {"rh_state": state_dim, "rh_link": link_dim, "lh_state": state_dim, "lh_link": link_dim,
+                    "tool": part_dim, "object": part_dim}
+        self.graph["token_dim"] = [type_dim[n] for n in g["token_type_names"]]
+        self.token_dim = max(self.graph["token_dim"])
+        self.flat_dim = sum(self.graph["token_dim"][t] for t in g["token_type"])
+        ref = self.ref
+        ref_palm = ref["link_pos"][:, self.palm_node]  # (T, 2, 3)
+        self.ref_wrist_vel = np.gradient(ref_palm, 1 / tasks.FPS, axis=0)
+        self.ref_part_pose = np.stack([ref["tool_pose"], ref["object_pose"]], 1)  # (T, 2, 7)
+        self.ref_part_mat = quat_to_mat(self.ref_part_pose[..., 3:])  # (T, 2, 3, 3)
+        self.ref_part_vel = np.gradient(self.ref_part_pose[..., :3], 1 / tasks.FPS, axis=0)
+        self.ref_tip_weight = np.clip((CONTACT_REF_NEAR - ref["tip_dist"]) / CONTACT_REF_RAMP, 0, 1)  # (T, 10)
+        touch = ref["tip_dist"] < FAIL_REF_TOUCH  # (T, 10)
+        self.ref_touch = np.stack([touch[:, :5].any(1), touch[:, 5:].any(1)], 1)  # (T, 2) per hand
+        link_side_of_pair = np.where(self.pair_a < self.num_links, self.link_side[np.minimum(self.pair_a, self.num_links - 1)], -1)
+        self.own_part_sensor = np.stack([(link_side_of_pair == k) & (self.pair_b == self.num_links + k)
+                                         for k in range(2)]).astype(float)  # (2, K): hand k with its own part
+        self.fail_tip = np.array([FAIL_TIP[f] for _ in SIDES for f in FINGERS])
+
+    # -- public API ------------------------------------------------------------------------------
+    def reset(self):
+        """Reset every env; returns the observation dict."""
+        self._reset_ids(np.arange(self.num_envs))
+        return self._observe()
+
+    def data(self, i):
+        """A fresh MjData holding env i's current state, after mj_forward."""
+        data = self.batch.get_data(int(i), mujoco.MjData(self.model))
+        fresh = mujoco.MjData(self.model)
+        mujoco.mj_setState(self.model, fresh, _full_state(self.model, data), mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        fresh.ctrl[:] = data.ctrl
+        mujoco.mj_forward(self.model, fresh)
+        return fresh
+
+    def step(self, actions):
+        actions = self._check_actions(actions)
+        nxt = np.minimum(self.frame + 1, self.num_frames - 1)
+        self._ctrl[:] = self.ref["ctrl"][nxt] + actions * self.action_scale
+        self.batch.step(nstep=SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_ACC)
+        self.frame, self.steps = nxt, self.steps + 1
+        diverged = ~np.isfinite(self._qpos).all(1) | ~(np.abs(self._qvel) < MAX_QVEL).all(1)
+        obs = self._observe()
+        reward, terms, errors = self._reward_and_errors()
+        failed = self._failed(errors) | diverged
+        truncated = (self.frame >= self.num_frames - 1) & ~failed
+        done = failed | truncated
+        reward = np.where(diverged, 0.0, reward)
+        self._accumulate(errors)
+        info = {"reward_terms": {k: self._tensor(v) for k, v in terms.items()},
+                "diverged": int(diverged.sum())}
+        if done.any():
+            ids = np.nonzero(done)[0]
+            info["episode"] = self._finish(ids, truncated[ids])
+            info["final_obs"] = obs  # true observation of the finished envs, for bootstrapping
+            self.diverged_total += int(diverged.sum())
+            self._reset_ids(ids)
+            obs = self._observe()
+        return obs, self._tensor(reward), self._tensor(failed, torch.bool), self._tensor(truncated, torch.bool), info
+
+    # -- resets ----------------------------------------------------------------------------------
+    def _reset_ids(self, ids):
+        n = len(ids)
+        last = max(1, int(0.98 * (self.num_frames - 1)))
+        start = self.rng.integers(0, last, n) if self.random_start else np.zeros(n, dtype=np.int64)
+        self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        qpos = np.tile(self.model.qpos0, (n, 1))
+        for hj in self.hjs:
+            qpos[:, hj.qpos] = self.ref["ctrl"][start][:, hj.ctrl]
+        for k in range(2):  # tool and object
+            qpos[:, self.part_qpos[k]: self.part_qpos[k] + 7] = self.ref_part_pose[start, k]
+        self._qpos[ids] = qpos
+        self._qvel[ids] = 0.0
+        self._ctrl[ids] = self.ref["ctrl"][start]
+        self.batch.forward(ids)
+        self.frame[ids], self.steps[ids] = start, 0
+        self._prev_pos_valid = getattr(self, "_prev_pos_valid", np.zeros(self.num_envs, bool))
+        self._prev_pos_valid[ids] = False
+        self._no_contact = getattr(self, "_no_contact", np.zeros((self.num_envs, 2), np.int64))
+        self._no_contact[ids] = 0
+        self._sums = getattr(self, "_sums", np.zeros((self.num_envs, 5)))  # E_t, E_r, E_j, E_ft, frames
+        self._sums[ids] = 0.0
+
+    def _check_actions(self, actions):
+        a = actions.detach().cpu().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions)
+        if a.shape != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {self.num_actions}), got {tuple(a.shape)}")
+        if not np.isfinite(a).all():
+            raise ValueError("actions contain NaN or infinite values; nothing was stepped")
+        return np.clip(a.astype(np.float64), -1.0, 1.0)
+
+    # -- observations ----------------------------------------------------------------------------
+    def _observe(self):
+        B, L = self.num_envs, self.num_links
+        pos = self._xpos[:, self.node_body]  # (B, N, 3) node world positions
+        mat = self._xmat[:, self.node_body].reshape(B, -1, 3, 3)  # (B, N, 3, 3)
+        if not hasattr(self, "_prev_pos"):
+            self._prev_pos = pos.copy()
+        prev = np.where(self._prev_pos_valid[:, None, None], self._prev_pos, pos)
+        vel = (pos - prev) * tasks.FPS  # (B, N, 3) finite-difference velocity over the control step
+        self._prev_pos, self._prev_pos_valid = pos.copy(), np.ones(B, bool)
+        self._vel = vel
+        sensor = self._sensordata[:, self.sensor_adr[:, None] + np.arange(CONTACT_SENSOR_DIM)]  # (B, K, 4)
+        found = sensor[..., 0] > 0  # (B, K)
+        force = np.linalg.norm(sensor[..., 1:], axis=-1) * found  # (B, K) newtons
+        self._found, self._force = found, force
+        contact = np.zeros((B, L + 2, L + 2), bool)
+        contact[:, self.pair_a, self.pair_b] = found
+        contact[:, self.pair_b, self.pair_a] = found
+        nxt = np.minimum(self.frame + 1, self.num_frames - 1)
+        palm_pos, palm_mat = pos[:, self.palm_node], mat[:, self.palm_node]  # (B, 2, 3), (B, 2, 3, 3)
+        wrist_of_link = palm_mat[:, self.link_side]  # (B, L, 3, 3)
+        # Link tokens.
+        link = np.zeros((B, L, link_layout()[1]))
+        s = self.link_slices
+        rel = pos[:, :L] - palm_pos[:, self.link_side]
+        link[..., s["pos_in_wrist"]] = np.einsum("blji,blj->bli", wrist_of_link, rel)
+        link[..., s["rot_in_wrist"]] = rot6(np.einsum("blji,bljk->blik", wrist_of_link, mat[:, :L]))
+        link[..., s["lin_vel"]] = vel[:, :L]
+        link[..., s["ref_pos_delta"]] = self.ref["link_pos"][nxt] - pos[:, :L]
+        link[..., s["contact"]] = (found.astype(float) @ self.sensor_link)[..., None] > 0
+        link[..., s["contact_force"]] = np.log1p(force @ self.sensor_link)[..., None]
+        # Hand state tokens.
+        states = []
+        for k, hj in enumerate(self.hjs):
+            st = np.zeros((B, self.state_slices["ref_joint_delta"].stop))
+            s, q = self.state_slices, self._qpos[:, hj.qpos]
+            st[:, s["wrist_pos"]] = palm_pos[:, k]
+            st[:, s["wrist_rot"]] = rot6(palm_mat[:, k])
+            st[:, s["wrist_lin_vel"]] = self._qvel[:, hj.dof[hj.wrist[:3]]]
+            st[:, s["wrist_ang_vel"]] = self._qvel[:, hj.dof[hj.wrist[3:]]]
+            st[:, s["joint_pos"]], st[:, s["joint_cos"]], st[:, s["joint_sin"]] = q, np.cos(q), np.sin(q)
+            st[:, s["joint_vel"]] = self._qvel[:, hj.dof]
+            ref_palm_mat = self.ref["link_mat"][nxt, self.palm_node[k]]
+            st[:, s["ref_wrist_pos_delta"]] = self.ref["link_pos"][nxt, self.palm_node[k]] - palm_pos[:, k]
+            st[:, s["ref_wrist_rot_delta"]] = rotvec(ref_palm_mat @ np.swapaxes(palm_mat[:, k], -1, -2))
+            st[:, s["ref_joint_delta"]] = self.ref["ctrl"][nxt][:, hj.ctrl] - q
+            states.append(st)
+        # Tool and object tokens.
+        parts = np.zeros((B, 2, part_layout()[1]))
+        s = self.part_slices
+        part_pos, part_mat = pos[:, L:], mat[:, L:]  # (B, 2, 3), (B, 2, 3, 3)
+        for k, name in enumerate(("right", "left")):
+            rel = part_pos - palm_pos[:, k: k + 1]
+            parts[..., s[f"pos_in_{name}_wrist"]] = np.einsum("bji,bpj->bpi", palm_mat[:, k], rel)
+            parts[..., s[f"rot_in_{name}_wrist"]] = rot6(np.einsum("bji,bpjk->bpik", palm_mat[:, k], part_mat))
+        parts[..., s["lin_vel"]] = self._qvel[:, self.part_dof[:, None] + np.arange(3)]
+        parts[..., s["ang_vel"]] = self._qvel[:, self.part_dof[:, None] + 3 + np.arange(3)]
+        parts[..., s["ref_pos_delta"]] = self.ref_part_pose[nxt, :, :3] - part_pos
+        parts[..., s["ref_rot_delta"]] = rotvec(self.ref_part_mat[nxt] @ np.swapaxes(part_mat, -1, -2))
+        # Assemble tokens in graph token order: rh state, rh links, lh state, lh links, tool, object.
+        tokens = np.zeros((B, len(self.graph["token_type"]), self.token_dim))
+        flat, t = [], 0
+        for k in range(2):
+            side_links = link[:, self.link_side == k]
+            for block in (states[k][:, None], side_links):
+                tokens[:, t: t + block.shape[1], : block.shape[2]] = block
+                flat.append(block.reshape(B, -1))
+                t += block.shape[1]
+        tokens[:, t: t + 2, : parts.shape[2]] = parts
+        flat.append(parts.reshape(B, -1))
+        obs = {"tokens": tokens, "pos": pos, "contact": contact, "flat": np.concatenate(flat, 1)}
+        return {k: self._tensor(v, torch.bool if k == "contact" else torch.float32) for k, v in obs.items()}
+
+    def _tensor(self, x, dtype=torch.float32):
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=self.device)
+
+    # -- reward, failure, metrics ----------------------------------------------------------------
+    def _reward_and_errors(self):
+        B, L, f = self.num_envs, self.num_links, self.frame
+        pos = self._xpos[:, self.node_body]
+        mat = self._xmat[:, self.node_body].reshape(B, -1, 3, 3)
+        link_err = np.linalg.norm(pos[:, :L] - self.ref["link_pos"][f], axis=-1)  # (B, L)
+        tip_err = np.linalg.norm(self._site_xpos[:, self.tip_site] - self.ref["tip_pos"][f], axis=-1)  # (B, 10)
+        wrist_err = link_err[:, self.palm_node]  # (B, 2)
+        wrist_rot_err = rot_angle(mat[:, self.palm_node], self.ref["link_mat"][f][:, self.palm_node])
+        part_err = np.linalg.norm(pos[:, L:] - self.ref_part_pose[f, :, :3], axis=-1)  # (B, 2)
+        part_rot_err = rot_angle(mat[:, L:], self.ref_part_mat[f])
+        wrist_vel_err = np.linalg.norm(self._vel[:, self.palm_node] - self.ref_wrist_vel[f], axis=-1)
+        part_vel_err = np.linalg.norm(self._vel[:, L:] - self.ref_part_vel[f], axis=-1)
+        side = self.link_side
+        prox = [np.mean(link_err[:, self.proximal & (side == k)], 1) for k in range(2)]
+        other = [np.mean(link_err[:, self.other & (side == k)], 1) for k in range(2)]
+        tip_force = self._force[:, self.tip_sensor]  # (B, 10)
+        weighted = tip_force * self.ref_tip_weight[f]
+        contact_sum = np.stack([weighted[:, :5].sum(1), weighted[:, 5:].sum(1)], 1)  # (B, 2)
+        exp = lambda wk, e: wk[0] * np.exp(-wk[1] * e)  # noqa: E731
+        terms = {
+            "wrist_pos": exp(REWARD_WRIST_POS, wrist_err).sum(1),
+            "wrist_rot": exp(REWARD_WRIST_ROT, wrist_rot_err).sum(1),
+            "wrist_vel": exp(REWARD_WRIST_VEL, wrist_vel_err).sum(1),
+            "fingertips": sum(exp(REWARD_TIP[fi], tip_err[:, k * 5 + j]) for k in range(2) for j, fi in enumerate(FINGERS)),
+            "proximal": exp(REWARD_PROXIMAL, prox[0]) + exp(REWARD_PROXIMAL, prox[1]),
+            "other_links": exp(REWARD_OTHER, other[0]) + exp(REWARD_OTHER, other[1]),
+            "part_pos": exp(REWARD_PART_POS, part_err).sum(1),
+            "part_rot": exp(REWARD_PART_ROT, part_rot_err).sum(1),
+            "part_vel": exp(REWARD_PART_VEL, part_vel_err).sum(1),
+            "contact": np.exp(-1.0 / (contact_sum + 1e-5)).sum(1),
+        }
+        errors = {"link": link_err, "tip": tip_err, "part": part_err, "part_rot": part_rot_err, "tip_force": tip_force}
+        reward = np.nan_to_num(sum(terms.values()), nan=0.0)
+        return reward, terms, errors
+
+    def _failed(self, e):
+        # A hand has lost its part when its reference touches the part but no link feels a force.
+        held = (self._force @ self.own_part_sensor.T) > 0  # (B, 2)
+        lost = self.ref_touch[self.frame] & ~held
+        self._no_contact = np.where(lost, self._no_contact + 1, 0)
+        side = self.link_side
+        fail = ((e["part"] > FAIL_PART_POS).any(1) | (e["part_rot"] > FAIL_PART_ROT).any(1)
+                | (e["tip"] > self.fail_tip).any(1)
+                | (e["link"][:, self.proximal] > FAIL_PROXIMAL).any(1)
+                | (e["link"][:, self.other & (side >= 0)] > FAIL_OTHER).any(1)
+                | (self._no_contact >= FAIL_NO_CONTACT_STEPS).any(1))
+        return fail & (self.steps >= FAIL_GRACE)
+
+    def _accumulate(self, e):
+        self._sums += np.stack([e["part"].mean(1) * 100, np.rad2deg(e["part_rot"]).mean(1) * 1.0,
+                                e["link"].mean(1) * 100, e["tip"].mean(1) * 100, np.ones(self.num_envs)], 1)
+
+    def _finish(self, ids, success):
+        sums = np.nan_to_num(self._sums[ids], nan=1e3)
+        n = np.maximum(sums[:, 4], 1)
+        return {"E_t": sums[:, 0] / n, "E_r": sums[:, 1] / n, "E_j": sums[:, 2] / n, "E_ft": sums[:, 3] / n,
+                "success": success.astype(float), "length": self.steps[ids].copy(), "env_ids": ids.copy()}
+
+
+def _full_state(model, data):
+    state = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    return state

@@ -1,0 +1,74 @@
+"""Tasks: what is in the scene and how it should move.
+
+A task is a small Python file in this folder that defines a `TASK = Task(...)`: the tool (held by
+the right hand) and the object (held or steadied by the left hand) as MJCF snippets made of
+primitives, how each hand holds its part (the part's pose in the palm frame), and the task motion:
+tool and object world poses at 60 Hz. env.py turns that into a full reference (wrist poses from
+the grasp offsets, finger angles by closing the fingers in simulation, per-link positions) and
+caches it.
+
+    import tasks
+    task = tasks.get("spread_bread")   # unknown names raise ValueError listing the valid ones
+
+Poses are (x, y, z, qw, qx, qy, qz) in metres, world frame, z up, table top at z = 0.
+"""
+import importlib
+import os
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Tuple
+
+import numpy as np
+
+FPS = 60.0  # reference frame rate (Hz), also the control rate
+
+
+@dataclass
+class Task:
+    name: str  # registry name, e.g. "spread_bread"
+    description: str  # one line for listings
+    tool_xml: str  # MJCF <mujoco> whose worldbody has one body named `tool_name` (env adds the free joint)
+    object_xml: str  # the same for the object
+    tool_name: str  # root body name of the tool: the tool node of the graph
+    object_name: str  # root body name of the object: the object node of the graph
+    duration: float  # seconds of reference motion
+    tool_in_palm: Tuple[float, ...]  # tool pose in the right palm frame while held (7)
+    object_in_palm: Tuple[float, ...]  # object pose in the left palm frame while held/steadied (7)
+    motion: Callable[[np.ndarray], Dict[str, np.ndarray]]  # times (T,) -> tool_pose, object_pose (T, 7)
+    close: Dict[str, Tuple[float, ...]] = field(default_factory=dict)  # optional closing targets per joint suffix
+
+
+def names():
+    """Task names: every module of this folder that defines TASK."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    return sorted(f[:-3] for f in os.listdir(here) if f.endswith(".py") and not f.startswith("_"))
+
+
+def get(name: str) -> Task:
+    valid = names()
+    if name not in valid:
+        raise ValueError(f"unknown task '{name}'; valid tasks: {', '.join(valid)}")
+    return importlib.import_module(f"tasks.{name}").TASK
+
+
+# ---------------------------------------------------------------------------------------------
+# Small pose helpers shared by task files (numpy, batched over leading axes; quaternions wxyz)
+
+def quat_from_axis_angle(axis, angle):
+    """(..., 3) unit axes and (...) angles -> (..., 4) quaternions."""
+    axis = np.asarray(axis, dtype=float)
+    half = np.asarray(angle, dtype=float)[..., None] / 2.0
+    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
+
+
+def quat_mul(a, b):
+    """Hamilton product of (..., 4) quaternions."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def smoothstep(x):
+    """0 -> 1 with zero slope at both ends, for easing motions in and out."""
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
