@@ -70,6 +70,8 @@ FAIL_OTHER = 0.08  # palm and level-2 links
 FAIL_NO_CONTACT_STEPS = 3  # a hand whose reference touches its part feels no force on it this long
 FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part counts as touching
 MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
+UNSTABLE_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                     int(mujoco.mjtWarning.mjWARN_BADQACC)]
 
 # Reward weights and sharpness (ManipTrans, distances in m, angles in rad)
 REWARD_TIP = {"thumb": (0.9, 100), "index": (0.8, 90), "middle": (0.75, 80), "ring": (0.6, 60), "pinky": (0.6, 60)}
@@ -589,11 +591,8 @@ class Env:
     def data(self, i):
         """A fresh MjData holding env i's current state, after mj_forward."""
         data = self.batch.get_data(int(i), mujoco.MjData(self.model))
-        fresh = mujoco.MjData(self.model)
-        mujoco.mj_setState(self.model, fresh, _full_state(self.model, data), mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        fresh.ctrl[:] = data.ctrl
-        mujoco.mj_forward(self.model, fresh)
-        return fresh
+        mujoco.mj_forward(self.model, data)
+        return data
 
     def step(self, actions):
         actions = self._check_actions(actions)
@@ -601,7 +600,11 @@ class Env:
         self._ctrl[:] = self.ref["ctrl"][nxt] + actions * self.action_scale
         self.batch.step(nstep=SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_ACC)
         self.frame, self.steps = nxt, self.steps + 1
-        diverged = ~np.isfinite(self._qpos).all(1) | ~(np.abs(self._qvel) < MAX_QVEL).all(1)
+        # MuJoCo resets an unstable simulation itself and counts a warning: catch both cases.
+        unstable = self.batch.warning[:, UNSTABLE_WARNINGS, 1].sum(1)
+        diverged = (unstable > self._unstable_count) | ~np.isfinite(self._qpos).all(1) | \
+            ~(np.abs(self._qvel) < MAX_QVEL).all(1)
+        self._unstable_count = unstable
         obs = self._observe()
         reward, terms, errors = self._reward_and_errors()
         failed = self._failed(errors) | diverged
@@ -635,6 +638,7 @@ class Env:
         self._qvel[ids] = 0.0
         self._ctrl[ids] = self.ref["ctrl"][start]
         self.batch.forward(ids)
+        self._unstable_count = self.batch.warning[:, UNSTABLE_WARNINGS, 1].sum(1)
         self.frame[ids], self.steps[ids] = start, 0
         self._prev_pos_valid = getattr(self, "_prev_pos_valid", np.zeros(self.num_envs, bool))
         self._prev_pos_valid[ids] = False
@@ -786,8 +790,3 @@ class Env:
         return {"E_t": sums[:, 0] / n, "E_r": sums[:, 1] / n, "E_j": sums[:, 2] / n, "E_ft": sums[:, 3] / n,
                 "success": success.astype(float), "length": self.steps[ids].copy(), "env_ids": ids.copy()}
 
-
-def _full_state(model, data):
-    state = np.zeros(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
-    mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    return state
