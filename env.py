@@ -523,6 +523,14 @@ class Env:
         self.frame = np.zeros(num_envs, dtype=np.int64)  # reference frame each env is at
         self.steps = np.zeros(num_envs, dtype=np.int64)  # control steps since its reset
         self.diverged_total = 0
+        # Per-env running state, filled by _observe / step.
+        N = len(self.node_body)
+        self._prev_pos = np.zeros((num_envs, N, 3))  # node positions at the previous observation
+        self._prev_pos_valid = np.zeros(num_envs, bool)  # False right after a reset: velocity 0
+        self._vel = np.zeros((num_envs, N, 3))  # finite-difference node velocities (m/s)
+        self._force = np.zeros((num_envs, len(self.pair_a)))  # contact force per sensor pair (N)
+        self._no_contact = np.zeros((num_envs, 2), np.int64)  # steps each hand has felt no force
+        self._sums = np.zeros((num_envs, 5))  # running E_t, E_r, E_j, E_ft sums and frame count
 
     # -- indices, computed once --------------------------------------------------------------
     def _index_model(self):
@@ -612,16 +620,18 @@ class Env:
         done = failed | truncated
         reward = np.where(diverged, 0.0, reward)
         self._accumulate(errors)
-        info = {"reward_terms": {k: self._tensor(v) for k, v in terms.items()},
-                "diverged": int(diverged.sum())}
+        term_values = self._tensor(np.stack(list(terms.values())))  # one conversion for all terms
+        info = {"reward_terms": dict(zip(terms, term_values)), "diverged": int(diverged.sum())}
         if done.any():
             ids = np.nonzero(done)[0]
             info["episode"] = self._finish(ids, truncated[ids])
             info["final_obs"] = obs  # true observation of the finished envs, for bootstrapping
             self.diverged_total += int(diverged.sum())
             self._reset_ids(ids)
-            obs = self._observe()
-        return obs, self._tensor(reward), self._tensor(failed, torch.bool), self._tensor(truncated, torch.bool), info
+            obs = {k: v.clone() for k, v in obs.items()}
+            for k, v in self._observe(ids).items():
+                obs[k][ids] = v
+        return obs, self._tensor(reward), self._tensor(failed), self._tensor(truncated), info
 
     # -- resets ----------------------------------------------------------------------------------
     def _reset_ids(self, ids):
@@ -640,11 +650,8 @@ class Env:
         self.batch.forward(ids)
         self._unstable_count = self.batch.warning[:, UNSTABLE_WARNINGS, 1].sum(1)
         self.frame[ids], self.steps[ids] = start, 0
-        self._prev_pos_valid = getattr(self, "_prev_pos_valid", np.zeros(self.num_envs, bool))
         self._prev_pos_valid[ids] = False
-        self._no_contact = getattr(self, "_no_contact", np.zeros((self.num_envs, 2), np.int64))
         self._no_contact[ids] = 0
-        self._sums = getattr(self, "_sums", np.zeros((self.num_envs, 5)))  # E_t, E_r, E_j, E_ft, frames
         self._sums[ids] = 0.0
 
     def _check_actions(self, actions):
@@ -656,32 +663,33 @@ class Env:
         return np.clip(a.astype(np.float64), -1.0, 1.0)
 
     # -- observations ----------------------------------------------------------------------------
-    def _observe(self):
-        B, L = self.num_envs, self.num_links
-        pos = self._xpos[:, self.node_body]  # (B, N, 3) node world positions
-        mat = self._xmat[:, self.node_body].reshape(B, -1, 3, 3)  # (B, N, 3, 3)
-        if not hasattr(self, "_prev_pos"):
-            self._prev_pos = pos.copy()
-        prev = np.where(self._prev_pos_valid[:, None, None], self._prev_pos, pos)
+    def _observe(self, rows=slice(None)):
+        """Observation dict of the envs `rows` (all by default), from the current state."""
+        L = self.num_links
+        qpos, qvel, frame = self._qpos[rows], self._qvel[rows], self.frame[rows]
+        pos = self._xpos[rows][:, self.node_body]  # (B, N, 3) node world positions
+        B = len(pos)
+        mat = self._xmat[rows][:, self.node_body].reshape(B, -1, 3, 3)  # (B, N, 3, 3)
+        prev = np.where(self._prev_pos_valid[rows, None, None], self._prev_pos[rows], pos)
         vel = (pos - prev) * tasks.FPS  # (B, N, 3) finite-difference velocity over the control step
-        self._prev_pos, self._prev_pos_valid = pos.copy(), np.ones(B, bool)
-        self._vel = vel
-        sensor = self._sensordata[:, self.sensor_adr[:, None] + np.arange(CONTACT_SENSOR_DIM)]  # (B, K, 4)
+        self._prev_pos[rows], self._prev_pos_valid[rows], self._vel[rows] = pos, True, vel
+        sensor = self._sensordata[rows][:, self.sensor_adr[:, None] + np.arange(CONTACT_SENSOR_DIM)]  # (B, K, 4)
         found = sensor[..., 0] > 0  # (B, K)
         force = np.linalg.norm(sensor[..., 1:], axis=-1) * found  # (B, K) newtons
-        self._found, self._force = found, force
+        self._force[rows] = force
         contact = np.zeros((B, L + 2, L + 2), bool)
         contact[:, self.pair_a, self.pair_b] = found
         contact[:, self.pair_b, self.pair_a] = found
-        nxt = np.minimum(self.frame + 1, self.num_frames - 1)
+        nxt = np.minimum(frame + 1, self.num_frames - 1)
         palm_pos, palm_mat = pos[:, self.palm_node], mat[:, self.palm_node]  # (B, 2, 3), (B, 2, 3, 3)
         wrist_of_link = palm_mat[:, self.link_side]  # (B, L, 3, 3)
         # Link tokens.
         link = np.zeros((B, L, link_layout()[1]))
         s = self.link_slices
         rel = pos[:, :L] - palm_pos[:, self.link_side]
-        link[..., s["pos_in_wrist"]] = np.einsum("blji,blj->bli", wrist_of_link, rel)
-        link[..., s["rot_in_wrist"]] = rot6(np.einsum("blji,bljk->blik", wrist_of_link, mat[:, :L]))
+        wrist_t = np.swapaxes(wrist_of_link, -1, -2)  # world -> wrist frame
+        link[..., s["pos_in_wrist"]] = (wrist_t @ rel[..., None])[..., 0]
+        link[..., s["rot_in_wrist"]] = rot6(wrist_t @ mat[:, :L])
         link[..., s["lin_vel"]] = vel[:, :L]
         link[..., s["ref_pos_delta"]] = self.ref["link_pos"][nxt] - pos[:, :L]
         link[..., s["contact"]] = (found.astype(float) @ self.sensor_link)[..., None] > 0
@@ -690,13 +698,13 @@ class Env:
         states = []
         for k, hj in enumerate(self.hjs):
             st = np.zeros((B, self.state_slices["ref_joint_delta"].stop))
-            s, q = self.state_slices, self._qpos[:, hj.qpos]
+            s, q = self.state_slices, qpos[:, hj.qpos]
             st[:, s["wrist_pos"]] = palm_pos[:, k]
             st[:, s["wrist_rot"]] = rot6(palm_mat[:, k])
-            st[:, s["wrist_lin_vel"]] = self._qvel[:, hj.dof[hj.wrist[:3]]]
-            st[:, s["wrist_ang_vel"]] = self._qvel[:, hj.dof[hj.wrist[3:]]]
+            st[:, s["wrist_lin_vel"]] = qvel[:, hj.dof[hj.wrist[:3]]]
+            st[:, s["wrist_ang_vel"]] = qvel[:, hj.dof[hj.wrist[3:]]]
             st[:, s["joint_pos"]], st[:, s["joint_cos"]], st[:, s["joint_sin"]] = q, np.cos(q), np.sin(q)
-            st[:, s["joint_vel"]] = self._qvel[:, hj.dof]
+            st[:, s["joint_vel"]] = qvel[:, hj.dof]
             ref_palm_mat = self.ref["link_mat"][nxt, self.palm_node[k]]
             st[:, s["ref_wrist_pos_delta"]] = self.ref["link_pos"][nxt, self.palm_node[k]] - palm_pos[:, k]
             st[:, s["ref_wrist_rot_delta"]] = rotvec(ref_palm_mat @ np.swapaxes(palm_mat[:, k], -1, -2))
@@ -708,14 +716,15 @@ class Env:
         part_pos, part_mat = pos[:, L:], mat[:, L:]  # (B, 2, 3), (B, 2, 3, 3)
         for k, name in enumerate(("right", "left")):
             rel = part_pos - palm_pos[:, k: k + 1]
-            parts[..., s[f"pos_in_{name}_wrist"]] = np.einsum("bji,bpj->bpi", palm_mat[:, k], rel)
-            parts[..., s[f"rot_in_{name}_wrist"]] = rot6(np.einsum("bji,bpjk->bpik", palm_mat[:, k], part_mat))
-        parts[..., s["lin_vel"]] = self._qvel[:, self.part_dof[:, None] + np.arange(3)]
-        parts[..., s["ang_vel"]] = self._qvel[:, self.part_dof[:, None] + 3 + np.arange(3)]
+            wrist_t = np.swapaxes(palm_mat[:, k: k + 1], -1, -2)  # (B, 1, 3, 3)
+            parts[..., s[f"pos_in_{name}_wrist"]] = (wrist_t @ rel[..., None])[..., 0]
+            parts[..., s[f"rot_in_{name}_wrist"]] = rot6(wrist_t @ part_mat)
+        parts[..., s["lin_vel"]] = qvel[:, self.part_dof[:, None] + np.arange(3)]
+        parts[..., s["ang_vel"]] = qvel[:, self.part_dof[:, None] + 3 + np.arange(3)]
         parts[..., s["ref_pos_delta"]] = self.ref_part_pose[nxt, :, :3] - part_pos
         parts[..., s["ref_rot_delta"]] = rotvec(self.ref_part_mat[nxt] @ np.swapaxes(part_mat, -1, -2))
         # Assemble tokens in graph token order: rh state, rh links, lh state, lh links, tool, object.
-        tokens = np.zeros((B, len(self.graph["token_type"]), self.token_dim))
+        tokens = np.zeros((B, len(self.graph["token_type"]), self.token_dim), np.float32)
         flat, t = [], 0
         for k in range(2):
             side_links = link[:, self.link_side == k]
@@ -725,11 +734,14 @@ class Env:
                 t += block.shape[1]
         tokens[:, t: t + 2, : parts.shape[2]] = parts
         flat.append(parts.reshape(B, -1))
-        obs = {"tokens": tokens, "pos": pos, "contact": contact, "flat": np.concatenate(flat, 1)}
-        return {k: self._tensor(v, torch.bool if k == "contact" else torch.float32) for k, v in obs.items()}
+        obs = {"tokens": tokens, "pos": pos.astype(np.float32), "contact": contact,
+               "flat": np.concatenate(flat, 1, dtype=np.float32)}
+        return {k: self._tensor(v) for k, v in obs.items()}
 
-    def _tensor(self, x, dtype=torch.float32):
-        return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype, device=self.device)
+    def _tensor(self, x):
+        """numpy -> torch without any torch compute (which would wake its thread pool)."""
+        x = np.ascontiguousarray(x, dtype=np.float32 if x.dtype == np.float64 else None)
+        return torch.from_numpy(x).to(self.device)
 
     # -- reward, failure, metrics ----------------------------------------------------------------
     def _reward_and_errors(self):

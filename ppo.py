@@ -65,11 +65,13 @@ class Args:
 
 
 def parse_args(argv=None):
+    """Args from the command line; `explicit` holds the names of the flags the user gave."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
-                            help=f.metadata["help"])
-    return Args(**vars(parser.parse_args(argv)))
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None,
+                            help=f"{f.metadata['help']} (default: {f.default!r})")
+    given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}
+    return Args(**given), set(given)
 
 
 class UsageError(Exception):
@@ -350,10 +352,14 @@ def train(args):
     return ckpt_path
 
 
-def load_for_eval(path, args):
+def load_for_eval(path, args, explicit=()):
+    """Policy of a checkpoint, with the run's own args; flags given explicitly (task, hand,
+    policy, preset) must match the checkpoint."""
     ckpt = load_checkpoint(path)
-    saved = Args(**{**ckpt["args"], "eval": args.eval, "play": args.play, "device": args.device,
+    overrides = {k: getattr(args, k) for k in ("task", "hand", "policy", "preset") if k in explicit}
+    saved = Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
                     "eval_episodes": args.eval_episodes})
+    validate(saved)
     env = envlib.Env(saved.task, saved.hand, num_envs=1)
     check_compatible(ckpt, saved, env, path)
     policy = make_policy(saved.policy, env, saved.preset)
@@ -361,11 +367,11 @@ def load_for_eval(path, args):
     return policy.to(torch.device(args.device)).eval(), saved, env
 
 
-def play(path, args):
+def play(path, args, explicit=()):
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         raise UsageError("--play needs a display (no DISPLAY is set); use --eval for numbers instead")
     import mujoco.viewer
-    policy, saved, _ = load_for_eval(path, args)
+    policy, saved, _ = load_for_eval(path, args, explicit)
     env = envlib.Env(saved.task, saved.hand, num_envs=1, random_start=False)
     obs = env.reset()
     shown = env.data(0)  # the viewer's copy of env 0
@@ -381,37 +387,38 @@ def play(path, args):
 
 
 def validate(args):
-    if not (args.eval or args.play or args.resume):
-        if args.task not in tasks.names():
-            raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())}")
-        if args.hand not in envlib.HANDS:
-            raise UsageError(f"unknown hand '{args.hand}'; valid hands: {', '.join(envlib.HANDS)}")
-        if args.policy not in POLICIES:
-            raise UsageError(f"unknown policy '{args.policy}'; valid policies: {', '.join(POLICIES)}")
-        if args.preset not in physgraph.PRESETS:
-            raise UsageError(f"unknown preset '{args.preset}'; valid presets: {', '.join(physgraph.PRESETS)}")
+    """One line for each kind of bad input (UsageError -> exit code 2)."""
+    if args.task not in tasks.names():
+        raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())}")
+    if args.hand not in envlib.HANDS:
+        raise UsageError(f"unknown hand '{args.hand}'; valid hands: {', '.join(envlib.HANDS)}")
+    if args.policy not in POLICIES:
+        raise UsageError(f"unknown policy '{args.policy}'; valid policies: {', '.join(POLICIES)}")
+    if args.preset not in physgraph.PRESETS:
+        raise UsageError(f"unknown preset '{args.preset}'; valid presets: {', '.join(physgraph.PRESETS)}")
     if args.envs < 1:
         raise UsageError(f"--envs must be a positive number of environments, got {args.envs}")
-    if args.device not in ("cpu", "cuda") or (args.device == "cuda" and not torch.cuda.is_available()):
-        raise UsageError(f"device '{args.device}' is not available; use cpu" + ("" if args.device != "cuda" else " (no CUDA here)"))
+    if args.device not in ("cpu", "cuda"):
+        raise UsageError(f"unknown device '{args.device}'; valid devices: cpu, cuda")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
 
 
 def main(argv=None):
-    args = parse_args(argv)
+    args, explicit = parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
         validate(args)
         if args.eval:
-            policy, saved, _ = load_for_eval(args.eval, args)
+            policy, saved, _ = load_for_eval(args.eval, args, explicit)
             print(evaluation_table(policy, saved, saved.policy))
         elif args.play:
-            play(args.play, args)
+            play(args.play, args, explicit)
         else:
-            if args.resume:
+            if args.resume:  # the run's own settings, except budget, device and threads
                 ckpt = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
-                keep = {k: getattr(args, k) for k in ("resume", "minutes", "device", "threads")}
-                if args.steps:
-                    keep["steps"] = args.steps
+                keep = {k: getattr(args, k) for k in ("resume", "minutes", "device", "threads", "steps")
+                        if k in explicit or k == "resume"}
                 args = Args(**{**ckpt["args"], **keep})
             train(args)
     except UsageError as exc:

@@ -1,0 +1,138 @@
+"""Benchmarks, printed as `key: value` lines. Ratios are measured in one run, so they survive a
+noisy shared machine; each is the median of several repeats, with its spread.
+
+    python bench.py env       # Env.step throughput vs raw mujoco.batch stepping of the same model
+    python bench.py params    # PhysGraph (paper preset) vs ManipTrans parameter counts
+    python bench.py policy    # forward+backward samples/s of PhysGraph, no-bias and MLP
+    python bench.py all
+"""
+import argparse
+import dataclasses
+import statistics
+import time
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+
+import env as envlib
+import physgraph
+import ppo
+
+
+def _median_spread(values):
+    return statistics.median(values), (max(values) - min(values))
+
+
+def bench_env(num_envs=64, steps=60, repeats=5):
+    """Env.step (physics, contacts made current, observations, reward, resets) vs raw Batch.step
+    of the same batch: the raw run restores the same starting state and replays the same
+    controls with plain `step(nstep=SUBSTEPS)`, so both simulate the same scenes."""
+    e = envlib.Env("spread_bread", "artimano", num_envs=num_envs, seed=0)
+    e.reset()
+    rng = np.random.default_rng(0)
+    state_fields = [f for f in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time")]
+    bound = {f: e.batch.bind(f) for f in state_fields}
+    ratios, env_rates, raw_rates = [], [], []
+    for _ in range(repeats):
+        snapshot = {f: v.copy() for f, v in bound.items()}
+        actions = torch.as_tensor(rng.uniform(-0.3, 0.3, (steps, num_envs, e.num_actions)), dtype=torch.float32)
+        controls = []
+        t0 = time.perf_counter()
+        for k in range(steps):
+            e.step(actions[k])
+            controls.append(e._ctrl.copy())
+        env_rate = steps * num_envs / (time.perf_counter() - t0)
+        after = {f: v.copy() for f, v in bound.items()}
+        for f, v in snapshot.items():
+            bound[f][:] = v
+        e.batch.forward()
+        t0 = time.perf_counter()
+        for ctrl in controls:
+            bound["ctrl"][:] = ctrl
+            e.batch.step(nstep=envlib.SUBSTEPS)
+        raw_rate = steps * num_envs / (time.perf_counter() - t0)
+        for f, v in after.items():  # continue the env from where it was
+            bound[f][:] = v
+        e.batch.forward()
+        ratios.append(env_rate / raw_rate)
+        env_rates.append(env_rate)
+        raw_rates.append(raw_rate)
+    ratio, spread = _median_spread(ratios)
+    print(f"env_envs: {num_envs}")
+    print(f"env_steps_per_s: {statistics.median(env_rates):.0f}")
+    print(f"raw_steps_per_s: {statistics.median(raw_rates):.0f}")
+    print(f"env_vs_raw: {ratio:.3f}")
+    print(f"env_vs_raw_spread: {spread:.3f}")
+
+
+def maniptrans_parameters(e):
+    """ManipTrans as the paper counts it: the residual MLP on the full observation plus two frozen
+    imitators (the same MLP on one hand's own observation, one hand's actions)."""
+    residual = physgraph.count_parameters(physgraph.MLPPolicy(e.flat_dim, e.num_actions))
+    g = e.graph
+    per_hand = sum(g["token_dim"][t] for t in g["token_type"] if g["token_type_names"][t].startswith("rh_"))
+    imitator = physgraph.count_parameters(physgraph.MLPPolicy(per_hand, e.num_actions // 2))
+    return residual + 2 * imitator, residual
+
+
+def bench_params():
+    e = envlib.Env("spread_bread", "artimano", num_envs=1)
+    n = physgraph.count_parameters(ppo.make_policy("physgraph", e, "paper"))
+    m, residual = maniptrans_parameters(e)
+    print(f"params_physgraph: {n}")
+    print(f"params_physgraph_cpu: {physgraph.count_parameters(ppo.make_policy('physgraph', e, 'cpu'))}")
+    print(f"params_maniptrans: {m}")
+    print(f"params_maniptrans_residual: {residual}")
+    print(f"params_ratio: {n / m:.3f}")
+
+
+def _samples_per_s(policy, obs, repeats):
+    rates = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        mean, log_std, value = policy(obs)
+        (mean.square().mean() + value.square().mean() + log_std.sum()).backward()
+        rates.append(len(value) / (time.perf_counter() - t0))
+    return rates[1:]  # the first call warms up
+
+
+def bench_policy(batches=(64, 1024), repeats=5, preset="cpu"):
+    e = envlib.Env("spread_bread", "artimano", num_envs=64, seed=0)
+    obs64 = e.reset()
+    for _ in range(5):
+        obs64, *_ = e.step(torch.zeros(64, e.num_actions))
+    for batch in batches:
+        obs = {k: v.repeat((batch // 64,) + (1,) * (v.dim() - 1)) for k, v in obs64.items()}
+        times = {}
+        for name in ("physgraph", "nobias", "mlp"):
+            policy = ppo.make_policy(name, e, preset)
+            rates = _samples_per_s(policy, obs, repeats)
+            times[name] = [batch / r for r in rates]
+            print(f"samples_per_s_{name}_{preset}_b{batch}: {statistics.median(rates):.0f}")
+        overhead = [f / n for f, n in zip(sorted(times["physgraph"]), sorted(times["nobias"]))]
+        med, spread = _median_spread(overhead)
+        print(f"bias_overhead_b{batch}: {med:.3f}")
+        print(f"bias_overhead_b{batch}_spread: {spread:.3f}")
+        if batch == max(batches):
+            print(f"bias_overhead: {med:.3f}")
+
+
+def main():
+    parser = argparse.ArgumentParser(description="PhysGraph benchmarks")
+    parser.add_argument("what", choices=["env", "params", "policy", "all"])
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--preset", default="cpu", help="PhysGraph preset for `policy`")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.what in ("env", "all"):
+        bench_env()
+    if args.what in ("params", "all"):
+        bench_params()
+    if args.what in ("policy", "all"):
+        bench_policy(preset=args.preset)
+
+
+if __name__ == "__main__":
+    main()
