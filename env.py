@@ -42,7 +42,7 @@ HANDS = ("artimano",)
 SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 CACHE_DIR = os.path.join(HERE, ".cache")
-REFERENCE_VERSION = 3  # bump when the reference recipe changes: invalidates the cache
+REFERENCE_VERSION = 4  # bump when the reference recipe changes: invalidates the cache
 
 # Physics and control
 PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
@@ -55,6 +55,8 @@ ACTION_SCALE_FINGER = 0.15  # rad per unit action
 # Reference synthesis
 CLOSE_SPEED = 0.02  # rad per frame while closing the fingers onto a part
 RELAX_FRAMES = 30  # frames of relaxing onto the surface after closing
+BACK_OFF_STEP = 0.005  # rad per back-off step onto the surface
+SURFACE_TOLERANCE = 0.0005  # m: a link this deep counts as resting on the surface
 STALL = 0.05  # rad: a closing joint this far behind its command is held back by a contact
 PRELOAD_CHOICES = (0.15, 0.12, 0.09, 0.06, 0.03, 0.0)  # rad past contact, largest that fits
 MAX_PENETRATION = 0.005  # m: no hand link deeper than this into tool or object at any frame
@@ -369,9 +371,36 @@ def close_grasp(model, side, part, part_pose_in_palm, task):
     for _ in range(RELAX_FRAMES * SUBSTEPS):
         data.ctrl[hj.ctrl[hj.finger]] = data.qpos[hj.qpos[hj.finger]]
         hold_step()
-    q_contact = data.qpos[hj.qpos[hj.finger]].copy()
+    # Back off, distal joints first, until each link rests on the surface (soft contacts under
+    # load sink in by millimetres; the reference should start from the surface itself).
+    q = data.qpos[hj.qpos[hj.finger]].copy()
+    data.qvel[:] = 0.0
+    part_bodies = {part_body}
+    for k in sorted(range(len(q)), key=lambda k: -_depth(model, joint_body[k])):
+        moved = {b for b in range(model.nbody) if _is_below(model, b, int(joint_body[k]))}
+        while q[k] > hj.lower[hj.finger][k] + BACK_OFF_STEP:
+            data.qpos[hj.qpos[hj.finger]] = q
+            mujoco.mj_forward(model, data)
+            if _hand_part_penetration(model, data, moved, part_bodies) <= SURFACE_TOLERANCE:
+                break
+            q[k] -= BACK_OFF_STEP
     flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
-    return q_contact, touched & flexion, finger_names
+    return q, touched & flexion, finger_names
+
+
+def _is_below(model, body, ancestor):
+    while body > 0:
+        if body == ancestor:
+            return True
+        body = int(model.body_parentid[body])
+    return False
+
+
+def _depth(model, body):
+    depth = 0
+    while body > 0:
+        body, depth = int(model.body_parentid[body]), depth + 1
+    return depth
 
 
 def _copy_without_gravity(model):

@@ -51,7 +51,8 @@ class Args:
     epochs: int = field(default=4, metadata={"help": "PPO epochs over each rollout"})
     minibatch: int = field(default=512, metadata={"help": "samples per gradient step"})
     lr: float = field(default=5e-4, metadata={"help": "initial learning rate (adapted by KL)"})
-    kl_target: float = field(default=0.02, metadata={"help": "KL per update that the learning rate aims at"})
+    kl_target: float = field(default=0.002, metadata={"help": "KL per action dimension per epoch that the learning rate aims at"})
+    log_std_init: float = field(default=-2.0, metadata={"help": "initial log std of the Gaussian policy (all policies)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip: float = field(default=0.2, metadata={"help": "PPO ratio and value clip"})
@@ -81,16 +82,16 @@ class UsageError(Exception):
 # ---------------------------------------------------------------------------------------------
 # Policies
 
-def make_policy(name, env, preset=None):
+def make_policy(name, env, preset=None, log_std_init=Args.log_std_init):
     """A module whose forward(obs) gives (mean, log_std, value) for env's observations."""
     if name not in POLICIES:
         raise UsageError(f"unknown policy '{name}'; valid policies: {', '.join(POLICIES)}")
     if name == "mlp":
-        return physgraph.MLPPolicy(env.flat_dim, env.num_actions)
+        return physgraph.MLPPolicy(env.flat_dim, env.num_actions, log_std_init=log_std_init)
     preset = preset or "cpu"
     if preset not in physgraph.PRESETS:
         raise UsageError(f"unknown preset '{preset}'; valid presets: {', '.join(physgraph.PRESETS)}")
-    cfg = dataclasses.replace(physgraph.PRESETS[preset], use_bias=(name == "physgraph"))
+    cfg = dataclasses.replace(physgraph.PRESETS[preset], use_bias=(name == "physgraph"), log_std_init=log_std_init)
     return physgraph.PhysGraphPolicy(env.graph, env.num_actions, cfg)
 
 
@@ -213,7 +214,7 @@ def train(args):
     os.makedirs(run_dir, exist_ok=True)
     env = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=args.seed)
     device = torch.device(args.device)
-    policy = make_policy(args.policy, env, args.preset).to(device)
+    policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
     value_norm = ValueNorm().to(device)
     optimizer = torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
     state = {"iteration": 0, "env_steps": 0, "lr": args.lr, "episodes": 0, "successes": 0}
@@ -319,9 +320,10 @@ def train(args):
                     p_losses.append(p_loss.item())
                     v_losses.append(v_loss.item())
                 kl = float(np.mean(kls[-max(1, n // args.minibatch):]))  # KL of this epoch
-                if kl > 2 * args.kl_target:
+                kl_per_dim = kl / A  # a threshold on the summed KL would shrink with the action count
+                if kl_per_dim > 2 * args.kl_target:
                     state["lr"] = max(state["lr"] / 1.5, 1e-6)
-                elif kl < 0.5 * args.kl_target:
+                elif kl_per_dim < 0.5 * args.kl_target:
                     state["lr"] = min(state["lr"] * 1.5, 1e-2)
                 for group in optimizer.param_groups:
                     group["lr"] = state["lr"]

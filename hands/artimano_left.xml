@@ -3,7 +3,7 @@
   <compiler angle="radian" autolimits="true" />
   <default>
     <default class="lh_hand">
-      <geom contype="1" conaffinity="2" condim="4" friction="1.5 0.02 0.001" solref="0.008 1" rgba="0.85 0.7 0.6 1" />
+      <geom contype="1" conaffinity="2" condim="4" friction="3.0 0.02 0.001" solref="0.008 1" rgba="0.85 0.7 0.6 1" />
       <joint damping="0.05" armature="0.002" limited="true" />
       <position kp="4.0" kv="0.12" />
     </default>

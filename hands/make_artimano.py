@@ -124,7 +124,7 @@ def build(left):
     hand = ET.SubElement(default, "default", attrib={"class": f"{side}_hand"})
     # Hand geoms: contype 1 / conaffinity 2, so the hands never collide with themselves or each
     # other but do collide with the table, tool and object (contype 2, conaffinity 3).
-    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="1.5 0.02 0.001",
+    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="3.0 0.02 0.001",
                   solref="0.008 1", rgba="0.85 0.7 0.6 1")
     ET.SubElement(hand, "joint", damping="0.05", armature="0.002", limited="true")
     ET.SubElement(hand, "position", kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")

@@ -9,8 +9,11 @@ import numpy as np
 
 from tasks import Task, smoothstep
 
-# Spoon, in its own frame: the handle along +y (gripped around the origin), a neck bending down,
-# and a flat bowl whose underside is SPOON_BOWL_BOTTOM below the handle axis.
+# Spoon, in its own frame: a round wooden handle along +y (gripped around the origin), a neck
+# bending down, and a flat bowl whose underside is SPOON_BOWL_BOTTOM below the handle axis.
+# The bowl's friction on the crust acts 4.5 cm below the handle axis, so every stroke tries to
+# roll the round handle in the grip: the replayed reference holds the spoon but lets it roll,
+# and a policy has to learn to grip and steer against it.
 SPOON_BOWL_CENTRE = (0.0, 0.15, -0.045)
 SPOON_BOWL_HALF = (0.02, 0.028, 0.004)
 SPOON_BOWL_BOTTOM = SPOON_BOWL_CENTRE[2] - SPOON_BOWL_HALF[2]
@@ -31,8 +34,9 @@ OBJECT_XML = f"""
 </body></worldbody></mujoco>"""
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
-# The handle lies across the right palm under the knuckles; fingers wrap it when closed.
-TOOL_IN_PALM = (0.075, 0.0, -0.031) + IDENTITY
+# The handle lies across the right palm, touching it under the knuckles, so that the closed
+# fingers squeeze it against the palm.
+TOOL_IN_PALM = (0.075, 0.0, -0.0212) + IDENTITY
 # The left palm rests flat on the bread's back half (0.5 mm of contact so that it presses).
 OBJECT_IN_PALM = (0.12, -0.06, -0.0365) + IDENTITY
 
