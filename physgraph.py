@@ -1,0 +1,478 @@
+"""
+PhysGraph: a graph-transformer policy for bimanual dexterous manipulation, plus its two baselines.
+
+One file, torch only, so that it can be copied into another project on its own.
+
+The policy sees one token per rigid body (each hand link, a state token per hand, the tool, the
+object), embeds each token with an MLP shared by its token type, prepends a learned [POL] token
+and runs a pre-LN transformer whose attention logits get a head-specific composite bias:
+
+    A[l, h] = Q K^T / sqrt(d_h) + B[h]
+
+    B[h](u, v) = lambda_sp   * b_sp[h, min(d(u, v), D_max)]                       spatial
+               + lambda_edge * b_edge[h, tau(u, v)]                               edge
+               + lambda_geo  * 1[d(u, v) > d0] * w_geo[h] * kappa(u, v)           geometric
+               + lambda_anat[h] * alpha_ser * S(u, v)      for the serial heads   anatomical
+               + lambda_anat[h] * alpha_syn * Y(u, v)      for the synergy heads  (global heads: 0)
+
+    d(u, v)     hop distance on the kinematic graph (bones: parent-child links, tool and object
+                linked to both palms and to each other)
+    tau(u, v)   3 self, else 2 if in contact (per sample), else 1 bone, else 0 disconnected
+    kappa(u, v) exp(-|p_u - p_v|^2 / (2 sigma^2)), sigma learnable
+    S(u, v)     serial mask: d(u, v) <= 1
+    Y(u, v)     synergy mask: same anatomical level (>= 1), same hand, different finger; diagonal
+
+The bias is defined on node pairs and lifted to token space by a fixed token -> node index (both
+tokens of a hand's palm map to the palm node). The [POL] row and column get one learned
+per-head scalar (Graphormer's virtual token). The bias is built once per forward and shared by
+all layers: the static terms (spatial, static edge, anatomical, [POL]) are built as (H, N, N)
+and lifted to (1, H, T+1, T+1); only contact and geometry are per sample. Those are gathered to
+token space first (contact bits, positions) and mixed into the heads by one batched matmul, so
+the only (B, H, T+1, T+1) tensor is the final float mask given to scaled_dot_product_attention.
+Every bias parameter starts non-zero (tables N(0, 0.02), lambdas 1, priors small), so every
+term gets a gradient from the first step (b_edge[:, 2] only once a contact occurs).
+
+Usage:
+    graph = env.graph                                   # dict of lists / numpy arrays, see PhysicalGraph
+    policy = PhysGraphPolicy(graph, num_actions, PRESETS['cpu'])
+    policy.update_normalizer(obs)                       # on rollout data, before the update
+    mean, log_std, value = policy(obs)                  # obs: dict of batch-first tensors
+    mean, log_std, value, info = policy(obs, return_attention=True)   # info['attention'], info['bias']
+Baselines:
+    PhysGraphPolicy(graph, num_actions, dataclasses.replace(cfg, use_bias=False))  # ignores contact/pos
+    MLPPolicy(flat_dim, num_actions)                                   # ManipTrans-style MLP on obs['flat']
+"""
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# -----------------------------------------------------------------------------
+# configuration
+
+
+@dataclass
+class PhysGraphConfig:
+    d_model: int = 64                         # token width d
+    n_heads: int = 8                          # attention heads H
+    n_layers: int = 4                         # transformer layers L
+    d_ffn: int = 512                          # hidden width of each layer's feed-forward
+    tokenizer_hidden: tuple = (256, 128)      # hidden widths of each token type's SiLU MLP
+    action_hidden: tuple = (1024, 512)        # hidden widths of the action-mean MLP on [POL]
+    value_hidden: tuple = (512, 256)          # hidden widths of the value MLP on [POL] (size not in the paper)
+    d_max: int = 5                            # hop distances are clipped here (d_max + 1 table entries)
+    d0: int = 2                               # geometric term only for pairs with hop distance > d0
+    sigma_init: float = 0.1                   # initial RBF bandwidth sigma (metres)
+    n_serial_heads: int = 2                   # heads 0 .. n_serial-1 get the serial bonus
+    n_synergy_heads: int = 2                  # the next n_synergy heads get the synergy bonus; rest: global
+    prior_init: float = 0.1                   # initial alpha_ser, alpha_syn, w_geo (non-zero: they train)
+    use_bias: bool = True                     # False: no-bias ablation (no bias module, no contact/pos)
+    log_std_init: float = -1.0                # initial state-independent log std of the actions
+
+
+PRESETS = {
+    # the paper's size: 4 x d64 layers, FFN 512, SiLU tokenizers 256-128, action head 1024-512;
+    # the paper gives no value-head size: 512-256 keeps the total at the paper's ~51% of ManipTrans
+    'paper': PhysGraphConfig(),
+    # chosen by measurement on 2 CPU cores (ArtiMANO graph, 37 tokens, batch 1024, forward +
+    # backward): ~2000 samples/s vs ~330 for 'paper'; d48 is 1.3x slower, 3 layers 1.4x slower
+    'cpu': PhysGraphConfig(d_model=32, n_layers=2, d_ffn=128, tokenizer_hidden=(64,),
+                           action_hidden=(256, 128), value_hidden=(256, 128)),
+}
+
+TABLE_INIT_STD = 0.02       # learned bias tables, [POL] bias and embeddings (Graphormer / nanoGPT)
+NORM_CLIP = 5.0             # normalised observations are clamped to +-NORM_CLIP
+NORM_EPS = 1e-8             # variance floor of the running normaliser
+HOP_UNREACHABLE = 1 << 30   # hop distance of disconnected nodes: above any path, d_max and d0
+NUM_EDGE_TYPES = 4          # tau: 0 disconnected, 1 bone, 2 contact, 3 self
+EDGE_NONE, EDGE_BONE, EDGE_CONTACT, EDGE_SELF = range(NUM_EDGE_TYPES)
+
+
+def count_parameters(module):
+    """Number of learnable scalars in a module."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+# -----------------------------------------------------------------------------
+# observation normaliser
+
+
+class RunningNorm(nn.Module):
+    """Running mean / variance of a feature tensor of shape `shape` (float64, parallel Welford
+    combine of whole batches); forward returns (x - mean) / std clamped to +-NORM_CLIP.
+    Buffers, so that checkpoints carry them. Before the first update it is the identity."""
+
+    def __init__(self, shape):
+        super().__init__()
+        self.register_buffer('mean', torch.zeros(shape, dtype=torch.float64))
+        self.register_buffer('var', torch.ones(shape, dtype=torch.float64))
+        self.register_buffer('count', torch.zeros((), dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x):
+        x = x.reshape(-1, *self.mean.shape).to(torch.float64)    # (n, *shape)
+        n = x.shape[0]
+        if n == 0:
+            return
+        batch_mean, batch_var = x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * n + delta.square() * self.count * n / total
+        self.mean += delta * n / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x):
+        mean, std = self.mean.to(x.dtype), (self.var + NORM_EPS).sqrt().to(x.dtype)
+        return ((x - mean) / std).clamp(-NORM_CLIP, NORM_CLIP)
+
+# -----------------------------------------------------------------------------
+# the physical graph: static buffers built once from the env's description
+
+
+class PhysicalGraph(nn.Module):
+    """Static node- and token-space buffers derived from the env's graph description (a dict of
+    lists / numpy arrays): node_names (N), bone_edges (E, 2), node_finger (N,) 0..4 or -1,
+    node_level (N,) 0 palm, 1..3 along a finger, -1 tool/object, node_side (N,) 0 right, 1 left,
+    -1 tool/object, token_type (T,), token_type_names, token_node (T,), token_dim (per type).
+
+    Node space is extended by one virtual [POL] node at index N, so that one index gather lifts
+    a node-space bias with its [POL] row and column to the token space (T + 1 tokens, [POL]
+    first). Buffers are not persistent: they follow from the graph, not from training."""
+
+    def __init__(self, graph, d_max, d0):
+        super().__init__()
+        def as_long(key):
+            return torch.as_tensor(graph[key], dtype=torch.long)
+        self.node_names = list(graph['node_names'])
+        self.token_type_names = list(graph['token_type_names'])
+        self.token_dim = [int(n) for n in graph['token_dim']]
+        bone_edges = as_long('bone_edges').reshape(-1, 2)
+        finger, level, side = as_long('node_finger'), as_long('node_level'), as_long('node_side')
+        token_type, token_node = as_long('token_type'), as_long('token_node')
+        N, T = len(self.node_names), len(token_type)
+        assert finger.shape == level.shape == side.shape == (N,), 'one finger/level/side per node'
+        assert token_node.shape == (T,) and 0 <= token_node.min() and token_node.max() < N
+        assert 0 <= token_type.min() and token_type.max() < len(self.token_type_names) == len(self.token_dim)
+        assert 0 <= bone_edges.min() and bone_edges.max() < N
+        self.num_nodes, self.num_tokens = N, T
+
+        # hop distance by Floyd-Warshall over the undirected bones; unreachable pairs stay far
+        hop = torch.full((N, N), HOP_UNREACHABLE, dtype=torch.long)
+        hop[bone_edges[:, 0], bone_edges[:, 1]] = 1
+        hop[bone_edges[:, 1], bone_edges[:, 0]] = 1
+        hop.fill_diagonal_(0)
+        for k in range(N):
+            hop = torch.minimum(hop, hop[:, k:k + 1] + hop[k:k + 1, :])
+        self_pair = torch.eye(N, dtype=torch.bool)
+        edge_type = torch.full((N, N), EDGE_NONE, dtype=torch.long)       # static part of tau
+        edge_type[hop == 1] = EDGE_BONE
+        edge_type[self_pair] = EDGE_SELF
+        same_level_other_finger = ((level[:, None] == level[None, :]) & (level[:, None] >= 1)
+                                   & (side[:, None] == side[None, :]) & (side[:, None] >= 0)
+                                   & (finger[:, None] != finger[None, :]))
+        self.register_buffer('hop_distance', hop.clamp(max=d_max), persistent=False)  # (N, N) 0..d_max
+        self.register_buffer('edge_type', edge_type, persistent=False)                # (N, N) 0, 1 or 3
+        self.register_buffer('serial_mask', (hop <= 1).float(), persistent=False)     # (N, N)
+        self.register_buffer('synergy_mask', (same_level_other_finger | self_pair).float(),
+                             persistent=False)                                         # (N, N)
+        self.register_buffer('geometric_gate', (hop > d0).float(), persistent=False)  # (N, N), unclipped hop
+        pol_mask = torch.zeros(N + 1, N + 1)
+        pol_mask[N, :] = pol_mask[:, N] = 1.0
+        self.register_buffer('pol_mask', pol_mask, persistent=False)                  # (N+1, N+1)
+        # token index 0 is [POL] -> virtual node N; token t + 1 -> token_node[t]
+        token_to_node = torch.cat([torch.tensor([N]), token_node])                    # (T+1,)
+        self.register_buffer('token_to_node', token_to_node, persistent=False)
+        pair_index = token_to_node[:, None] * (N + 1) + token_to_node[None, :]        # (T+1, T+1) into (N+1)^2
+        self.register_buffer('token_pair_index', pair_index.flatten(), persistent=False)
+        # per-sample terms are built directly in token space (gathering the per-sample inputs is
+        # cheaper than gathering (B, ., N, N) products); these are their static masks, lifted once
+        def lift_static(mask):
+            return self.lift(F.pad(mask.float(), (0, 1, 0, 1)))                      # (T+1, T+1), 0 at [POL]
+        # (2, T+1, T+1): the pairs where a contact turns tau 0 (resp. 1) into 2; never self pairs
+        contact_masks = torch.stack([lift_static(edge_type == EDGE_NONE), lift_static(edge_type == EDGE_BONE)])
+        self.register_buffer('token_contact_masks', contact_masks, persistent=False)
+        self.register_buffer('token_geometric_gate', lift_static(self.geometric_gate), persistent=False)
+        # tokens grouped by type, so that each type's tokenizer runs once over all its tokens
+        order = torch.argsort(token_type, stable=True)
+        self.register_buffer('type_order', order, persistent=False)                   # (T,)
+        self.register_buffer('type_order_inverse', torch.argsort(order), persistent=False)
+        self.tokens_per_type = torch.bincount(token_type, minlength=len(self.token_dim)).tolist()
+
+    def lift(self, x):
+        """(..., N+1, N+1) extended node space -> (..., T+1, T+1) token space ([POL] first)."""
+        Tp = len(self.token_to_node)
+        return x.flatten(-2)[..., self.token_pair_index].unflatten(-1, (Tp, Tp))
+
+    def lift_contact(self, contact):
+        """(B, N, N) bool node contacts -> (B, T+1, T+1) float, 0 on the [POL] row and column."""
+        return self.lift(F.pad(contact.float(), (0, 1, 0, 1)))
+
+    def lift_positions(self, pos):
+        """(B, N, 3) node positions -> (B, T+1, 3) token positions ([POL] at the origin)."""
+        return F.pad(pos, (0, 0, 0, 1))[:, self.token_to_node]
+
+# -----------------------------------------------------------------------------
+# the composite bias (its own module, as in Graphormer; attention only adds it)
+
+
+class CompositeBias(nn.Module):
+    """Builds the (B or 1, H, T+1, T+1) float attention bias of the paper's section IV."""
+
+    def __init__(self, graph: PhysicalGraph, cfg: PhysGraphConfig):
+        super().__init__()
+        H = cfg.n_heads
+        n_special = cfg.n_serial_heads + cfg.n_synergy_heads
+        assert n_special <= H, 'serial + synergy heads must fit in n_heads'
+        self.graph = graph
+        self.n_heads, self.n_serial, self.n_synergy = H, cfg.n_serial_heads, cfg.n_synergy_heads
+        self.spatial_table = nn.Parameter(torch.randn(H, cfg.d_max + 1) * TABLE_INIT_STD)   # b_sp
+        self.edge_table = nn.Parameter(torch.randn(H, NUM_EDGE_TYPES) * TABLE_INIT_STD)     # b_edge
+        self.pol_bias = nn.Parameter(torch.randn(H) * TABLE_INIT_STD)                       # [POL] row/col
+        self.geometric_weight = nn.Parameter(torch.full((H,), cfg.prior_init))              # w_geo
+        self.log_sigma = nn.Parameter(torch.tensor(math.log(cfg.sigma_init)))               # sigma > 0
+        self.lambda_spatial = nn.Parameter(torch.tensor(1.0))
+        self.lambda_edge = nn.Parameter(torch.tensor(1.0))
+        self.lambda_geometric = nn.Parameter(torch.tensor(1.0))
+        # only specialised heads have a lambda_anat: a global head's would never get a gradient
+        self.lambda_anatomical = nn.Parameter(torch.ones(n_special))
+        self.alpha_serial = nn.Parameter(torch.tensor(cfg.prior_init))
+        self.alpha_synergy = nn.Parameter(torch.tensor(cfg.prior_init))
+
+    def static_bias(self):
+        """Spatial + static edge + anatomical + [POL] terms, (1, H, T+1, T+1)."""
+        g, H = self.graph, self.n_heads
+        spatial = self.spatial_table[:, g.hop_distance]                     # (H, N, N)
+        edge = self.edge_table[:, g.edge_type]                              # (H, N, N)
+        zeros = self.lambda_anatomical.new_zeros
+        serial_coef = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial,
+                                 zeros(H - self.n_serial)])                 # (H,)
+        synergy_coef = torch.cat([zeros(self.n_serial),
+                                  self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
+                                  zeros(H - self.n_serial - self.n_synergy)])
+        node_bias = (self.lambda_spatial * spatial + self.lambda_edge * edge
+                     + serial_coef[:, None, None] * g.serial_mask
+                     + synergy_coef[:, None, None] * g.synergy_mask)       # (H, N, N)
+        node_bias = F.pad(node_bias, (0, 1, 0, 1)) + self.pol_bias[:, None, None] * g.pol_mask
+        return g.lift(node_bias).unsqueeze(0)                               # (1, H, T+1, T+1)
+
+    def sample_channels(self, contact, pos):
+        """The per-sample part has three channels, each scaled per head: contact on an
+        unconnected pair (tau 0 -> 2), contact on a bone (tau 1 -> 2), and the gated RBF
+        kernel. Self pairs (also the two palm tokens) never count as contact.
+        Returns channels (B, 3, T+1, T+1) and their per-head coefficients (H, 3)."""
+        g = self.graph
+        contact = g.lift_contact(contact)                                   # (B, T', T')
+        token_pos = g.lift_positions(pos.to(self.log_sigma.dtype))          # (B, T', 3)
+        # exact pairwise distances (not the |a|^2 + |b|^2 - 2ab shortcut), 3x faster than broadcasting
+        exact = 'donot_use_mm_for_euclid_dist'
+        sq_dist = torch.cdist(token_pos, token_pos, compute_mode=exact).square()   # (B, T', T')
+        kappa = torch.exp(sq_dist * (-0.5 / self.log_sigma.exp() ** 2))     # (B, T', T')
+        channels = torch.cat([contact[:, None] * g.token_contact_masks,     # (B, 2, T', T')
+                              (kappa * g.token_geometric_gate)[:, None]], 1)   # (B, 3, T', T')
+        b_edge = self.edge_table
+        coef = torch.stack([self.lambda_edge * (b_edge[:, EDGE_CONTACT] - b_edge[:, EDGE_NONE]),
+                            self.lambda_edge * (b_edge[:, EDGE_CONTACT] - b_edge[:, EDGE_BONE]),
+                            self.lambda_geometric * self.geometric_weight], 1)   # (H, 3)
+        return channels, coef
+
+    def forward(self, contact, pos):
+        """contact (B, N, N) bool, pos (B, N, 3) metres -> bias (B, H, T+1, T+1)."""
+        B, N = pos.shape[:2]
+        assert N == self.graph.num_nodes and contact.shape == (B, N, N), 'contact/pos do not match the graph'
+        static = self.static_bias()                                         # (1, H, T', T')
+        channels, coef = self.sample_channels(contact, pos)                  # (B, 3, T', T'), (H, 3)
+        Tp = static.shape[-1]
+        # coef @ channels, then the static part added in place: the only (B, H, T', T') tensor is the result
+        bias = torch.bmm(coef.expand(B, -1, -1), channels.reshape(B, 3, Tp * Tp))    # (B, H, T'^2)
+        bias.add_(static.reshape(1, self.n_heads, Tp * Tp))
+        return bias.view(B, self.n_heads, Tp, Tp)
+
+# -----------------------------------------------------------------------------
+# tokenizer and transformer
+
+
+def mlp(sizes, activation):
+    """Linear layers of the given sizes with `activation` between them (none after the last)."""
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class Tokenizer(nn.Module):
+    """Eq. 3: h_i = LN(f_type(i)(x_i) + e_i), one SiLU MLP per token type (shared by all tokens
+    of that type, reading only that type's features) and a learned per-token embedding e_i."""
+
+    def __init__(self, graph: PhysicalGraph, cfg: PhysGraphConfig):
+        super().__init__()
+        self.graph = graph
+        self.type_mlps = nn.ModuleList(mlp([dim, *cfg.tokenizer_hidden, cfg.d_model], nn.SiLU)
+                                       for dim in graph.token_dim)
+        self.token_embedding = nn.Parameter(torch.randn(graph.num_tokens, cfg.d_model) * TABLE_INIT_STD)
+        self.ln = nn.LayerNorm(cfg.d_model)
+
+    def forward(self, tokens):
+        """tokens (B, T, F) normalised -> (B, T, d)."""
+        g = self.graph
+        tokens_of_type = g.type_order.split(g.tokens_per_type)             # index views, one per type
+        embedded = [f(tokens[:, index, :dim])                               # (B, T_type, dim) -> (B, T_type, d)
+                    for f, index, dim in zip(self.type_mlps, tokens_of_type, g.token_dim) if len(index)]
+        h = torch.cat(embedded, 1).index_select(1, g.type_order_inverse)   # (B, T, d) token order
+        return self.ln(h + self.token_embedding)
+
+
+class SelfAttention(nn.Module):
+
+    def __init__(self, cfg: PhysGraphConfig):
+        super().__init__()
+        assert cfg.d_model % cfg.n_heads == 0
+        self.n_heads = cfg.n_heads
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+
+    def forward(self, x, bias, return_attention=False):
+        """x (B, T', d), bias (B or 1, H, T', T') or None -> (B, T', d), attention or None."""
+        B, Tp, d = x.shape
+        qkv = self.qkv(x).view(B, Tp, 3, self.n_heads, d // self.n_heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)                                # each (B, H, T', dh)
+        attention = None
+        if return_attention:   # explicit softmax, the same maths as the fused kernel below
+            logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])     # (B, H, T', T')
+            if bias is not None:
+                logits = logits + bias
+            attention = logits.softmax(-1)
+            y = attention @ v
+        else:                  # the bias is added after the 1/sqrt(dh) scaling
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+        return self.proj(y.transpose(1, 2).reshape(B, Tp, d)), attention
+
+
+class Block(nn.Module):
+    """Pre-LN transformer layer: x + attn(LN(x)), then x + FFN(LN(x))."""
+
+    def __init__(self, cfg: PhysGraphConfig):
+        super().__init__()
+        self.ln_attention = nn.LayerNorm(cfg.d_model)
+        self.attention = SelfAttention(cfg)
+        self.ln_ffn = nn.LayerNorm(cfg.d_model)
+        self.ffn = mlp([cfg.d_model, cfg.d_ffn, cfg.d_model], nn.GELU)
+
+    def forward(self, x, bias, return_attention=False):
+        y, attention = self.attention(self.ln_attention(x), bias, return_attention)
+        x = x + y
+        return x + self.ffn(self.ln_ffn(x)), attention
+
+# -----------------------------------------------------------------------------
+# policies
+
+
+def init_heads(action_mean, value):
+    """Orthogonal init (CleanRL / ManipTrans): gain sqrt(2) on hidden layers, 0.01 on the
+    action-mean output (near-zero actions at start), 1.0 on the value output."""
+    for net, out_gain in ((action_mean, 0.01), (value, 1.0)):
+        linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+        for i, m in enumerate(linears):
+            nn.init.orthogonal_(m.weight, out_gain if i == len(linears) - 1 else math.sqrt(2))
+            nn.init.zeros_(m.bias)
+
+
+class PhysGraphPolicy(nn.Module):
+    """Graph-transformer actor-critic. forward(obs) -> mean (B, A), log_std (A,), value (B,).
+    obs: 'tokens' (B, T, F); with cfg.use_bias also 'contact' (B, N, N) bool and 'pos' (B, N, 3)."""
+
+    def __init__(self, graph, num_actions, cfg: PhysGraphConfig = None):
+        super().__init__()
+        self.cfg = cfg = cfg or PhysGraphConfig()
+        self.graph = PhysicalGraph(graph, cfg.d_max, cfg.d0)
+        g = self.graph
+        self.token_norm = RunningNorm((g.num_tokens, max(g.token_dim)))     # per token, per feature
+        self.tokenizer = Tokenizer(g, cfg)
+        self.pol_token = nn.Parameter(torch.randn(1, 1, cfg.d_model) * TABLE_INIT_STD)   # e_POL
+        self.bias = CompositeBias(g, cfg) if cfg.use_bias else None
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_final = nn.LayerNorm(cfg.d_model)
+        self.action_mean = mlp([cfg.d_model, *cfg.action_hidden, num_actions], nn.SiLU)
+        self.value = mlp([cfg.d_model, *cfg.value_hidden, 1], nn.SiLU)
+        self.log_std = nn.Parameter(torch.full((num_actions,), cfg.log_std_init))
+        self._init_weights()
+
+    def _init_weights(self):
+        # tokenizers: orthogonal, so that token content starts O(1) beside the small embedding
+        for type_mlp in self.tokenizer.type_mlps:
+            linears = [m for m in type_mlp if isinstance(m, nn.Linear)]
+            for i, m in enumerate(linears):
+                nn.init.orthogonal_(m.weight, 1.0 if i == len(linears) - 1 else math.sqrt(2))
+                nn.init.zeros_(m.bias)
+        # transformer: nanoGPT-style normal(0.02), residual projections scaled down by depth
+        for m in self.blocks.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=TABLE_INIT_STD)
+                nn.init.zeros_(m.bias)
+        for block in self.blocks:
+            for proj in (block.attention.proj, block.ffn[-1]):
+                nn.init.normal_(proj.weight, std=TABLE_INIT_STD / math.sqrt(2 * self.cfg.n_layers))
+        init_heads(self.action_mean, self.value)
+
+    def num_parameters(self):
+        return count_parameters(self)
+
+    @torch.no_grad()
+    def update_normalizer(self, obs):
+        self.token_norm.update(obs['tokens'])
+
+    def forward(self, obs, return_attention=False):
+        B, *token_shape = obs['tokens'].shape
+        assert tuple(token_shape) == self.token_norm.mean.shape, \
+            f"obs['tokens'] is (B, {token_shape}), the graph wants (B, {list(self.token_norm.mean.shape)})"
+        tokens = self.token_norm(obs['tokens'])                             # (B, T, F)
+        h = torch.cat([self.pol_token.expand(B, -1, -1), self.tokenizer(tokens)], 1)   # (B, T+1, d)
+        bias = None
+        if self.bias is not None:
+            assert 'contact' in obs and 'pos' in obs, "the full PhysGraph needs obs['contact'] and obs['pos']"
+            bias = self.bias(obs['contact'], obs['pos'])                    # (B, H, T+1, T+1)
+        attentions = []
+        for block in self.blocks:
+            h, attention = block(h, bias, return_attention)
+            attentions.append(attention)
+        pol = self.ln_final(h[:, 0])                                        # (B, d)
+        out = self.action_mean(pol), self.log_std, self.value(pol).squeeze(-1)
+        if return_attention:
+            return (*out, {'attention': attentions, 'bias': bias})
+        return out
+
+
+class MLPPolicy(nn.Module):
+    """ManipTrans-style baseline on obs['flat']: encoder 3 x 512 -> 256 (SiLU), trunk
+    512-128-64 (ELU) shared by a linear action-mean head and a linear value head."""
+
+    def __init__(self, flat_dim, num_actions, encoder=(512, 512, 512, 256), trunk=(512, 128, 64),
+                 log_std_init=-1.0):
+        super().__init__()
+        self.flat_norm = RunningNorm((flat_dim,))
+        self.encoder = nn.Sequential(mlp([flat_dim, *encoder], nn.SiLU), nn.SiLU())
+        self.trunk = nn.Sequential(mlp([encoder[-1], *trunk], nn.ELU), nn.ELU())
+        self.action_mean = nn.Linear(trunk[-1], num_actions)
+        self.value = nn.Linear(trunk[-1], 1)
+        self.log_std = nn.Parameter(torch.full((num_actions,), log_std_init))
+        for m in (*self.encoder.modules(), *self.trunk.modules()):
+            if isinstance(m, nn.Linear):
+                nn.init.orthogonal_(m.weight, math.sqrt(2))
+                nn.init.zeros_(m.bias)
+        init_heads(self.action_mean, self.value)
+
+    def num_parameters(self):
+        return count_parameters(self)
+
+    @torch.no_grad()
+    def update_normalizer(self, obs):
+        self.flat_norm.update(obs['flat'])
+
+    def forward(self, obs, return_attention=False):
+        assert not return_attention, 'the MLP has no attention'
+        z = self.trunk(self.encoder(self.flat_norm(obs['flat'])))           # (B, 64)
+        return self.action_mean(z), self.log_std, self.value(z).squeeze(-1)

@@ -1,0 +1,694 @@
+"""Tests of the PhysGraph reference implementation: pytest test_physgraph.py (2 cores, minutes).
+
+1. physgraph.py: each bias term against a hand computation of the paper's formula on a small
+   hand-made graph, gradients of every parameter, batch independence, the no-bias ablation,
+   SDPA against explicit softmax attention, the running normaliser.
+2. env.py: the graph derived from the MJCF, contacts against MuJoCo's own contact list and
+   forces against mj_contactForce, the reference's penetration check, the zero-action replay,
+   reward and metrics on known states, determinism, bad actions, divergence.
+3. ppo.py: training writes its CSV and checkpoint, resume, eval, checkpoint round trip, bad
+   input exits with code 2, and a short training run that improves on its start.
+"""
+import csv
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import env as envlib
+import physgraph as pg
+import ppo
+import tasks
+
+torch.set_num_threads(2)
+
+
+# ==============================================================================================
+# physgraph.py: the policy and its bias
+# ==============================================================================================
+
+# one right hand (palm, thumb 1-3, index 1-3), a tool and an object
+NAMES = ['rh_palm', 'rh_thumb1', 'rh_thumb2', 'rh_thumb3', 'rh_index1', 'rh_index2', 'rh_index3', 'tool', 'object']
+PALM, THUMB1, THUMB2, THUMB3, INDEX1, INDEX2, INDEX3, TOOL, OBJECT = range(len(NAMES))
+BONES = [(PALM, THUMB1), (THUMB1, THUMB2), (THUMB2, THUMB3), (PALM, INDEX1), (INDEX1, INDEX2),
+         (INDEX2, INDEX3), (TOOL, PALM), (OBJECT, PALM), (TOOL, OBJECT)]
+N = len(NAMES)
+TOKEN_NODE = [PALM] + list(range(INDEX3 + 1)) + [TOOL, OBJECT]      # state token, 7 link tokens, tool, object
+TOKEN_TYPE = [0] + [1] * 7 + [2, 3]
+T = len(TOKEN_NODE)
+STATE_TOKEN, PALM_LINK_TOKEN = 1, 2                                   # token indices after [POL]
+
+
+def token_of(node):
+    """Index (with [POL] at 0) of the last token that maps to `node` (its link token)."""
+    return max(i for i, n in enumerate(TOKEN_NODE) if n == node) + 1
+A = 5                                                                 # actions
+
+
+def small_graph():
+    return dict(node_names=NAMES, bone_edges=np.array(BONES),
+                node_finger=np.array([-1, 0, 0, 0, 1, 1, 1, -1, -1]),
+                node_level=np.array([0, 1, 2, 3, 1, 2, 3, -1, -1]),
+                node_side=np.array([0, 0, 0, 0, 0, 0, 0, -1, -1]),
+                token_type=np.array(TOKEN_TYPE), token_type_names=['rh_state', 'rh_link', 'tool', 'object'],
+                token_node=np.array(TOKEN_NODE), token_dim=[5, 4, 6, 3])
+
+
+def make_obs(B, seed=0, contacts=()):
+    """contacts: (batch index, node u, node v) triples, made symmetric."""
+    g = torch.Generator().manual_seed(seed)
+    dims = small_graph()['token_dim']
+    tokens = torch.randn(B, T, max(dims), generator=g)
+    for t, ty in enumerate(TOKEN_TYPE):
+        tokens[:, t, dims[ty]:] = 0
+    contact = torch.zeros(B, N, N, dtype=torch.bool)
+    for b, u, v in contacts:
+        contact[b, u, v] = contact[b, v, u] = True
+    pos = torch.randn(B, N, 3, generator=g) * 0.05      # a few cm apart, so the RBF is not ~0
+    return dict(tokens=tokens, contact=contact, pos=pos, flat=tokens.flatten(1))
+
+
+def randomise_bias(bias, seed=1):
+    """Give every bias parameter a distinct random value, so that each term shows."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in bias.named_parameters():
+            p.copy_(torch.randn(p.shape, generator=g))
+        bias.log_sigma.fill_(math.log(0.07))
+
+
+def hop_by_bfs(u, v):
+    frontier, seen, d = {u}, {u}, 0
+    while frontier:
+        if v in frontier:
+            return d
+        frontier = {b for a in frontier for e in BONES for b in e if a in e and b != a} - seen
+        seen |= frontier
+        d += 1
+    return math.inf
+
+
+def expected_bias(bias, cfg, contact, pos):
+    """The paper's composite bias, one entry at a time."""
+    p = {name: t.detach().tolist() for name, t in bias.named_parameters()}
+    sigma = math.exp(p['log_sigma'])
+    finger, level = small_graph()['node_finger'], small_graph()['node_level']
+    bones = {frozenset(e) for e in BONES}
+    B, H = contact.shape[0], cfg.n_heads
+    out = torch.zeros(B, H, T + 1, T + 1, dtype=torch.float64)
+    for b in range(B):
+        for h in range(H):
+            for i in range(T + 1):
+                for j in range(T + 1):
+                    if i == 0 or j == 0:
+                        out[b, h, i, j] = p['pol_bias'][h]
+                        continue
+                    u, v = TOKEN_NODE[i - 1], TOKEN_NODE[j - 1]
+                    d = hop_by_bfs(u, v)
+                    tau = 3 if u == v else 2 if contact[b, u, v] else 1 if frozenset((u, v)) in bones else 0
+                    kappa = math.exp(-float(((pos[b, u] - pos[b, v]) ** 2).sum()) / (2 * sigma ** 2))
+                    value = (p['lambda_spatial'] * p['spatial_table'][h][min(d, cfg.d_max)]
+                             + p['lambda_edge'] * p['edge_table'][h][tau]
+                             + p['lambda_geometric'] * (d > cfg.d0) * p['geometric_weight'][h] * kappa)
+                    if h < cfg.n_serial_heads:
+                        value += p['lambda_anatomical'][h] * p['alpha_serial'] * (d <= 1)
+                    elif h < cfg.n_serial_heads + cfg.n_synergy_heads:
+                        synergy = u == v or (level[u] == level[v] >= 1 and finger[u] != finger[v])
+                        value += p['lambda_anatomical'][h] * p['alpha_synergy'] * synergy
+                    out[b, h, i, j] = value
+    return out
+
+
+CFG = dataclasses.replace(pg.PRESETS['cpu'], d_model=16, n_layers=2, d_ffn=32, tokenizer_hidden=(16,),
+                          action_hidden=(32,), value_hidden=(32,))
+
+
+@pytest.fixture
+def policy():
+    torch.manual_seed(0)
+    return pg.PhysGraphPolicy(small_graph(), A, CFG)
+
+
+def test_hop_distance_and_static_masks(policy):
+    g = policy.graph
+    hop = g.hop_distance
+    assert hop[PALM, THUMB3] == 3 and hop[THUMB1, TOOL] == 2 and hop[THUMB2, OBJECT] == 3
+    assert hop[TOOL, OBJECT] == 1 and hop[THUMB3, THUMB3] == 0
+    assert hop[THUMB3, INDEX3] == CFG.d_max                  # 6 hops, clipped
+    for u in range(N):
+        for v in range(N):
+            assert hop[u, v] == min(hop_by_bfs(u, v), CFG.d_max)
+            assert g.geometric_gate[u, v] == (hop_by_bfs(u, v) > CFG.d0)
+            assert g.serial_mask[u, v] == (hop_by_bfs(u, v) <= 1)
+    assert g.edge_type[TOOL, PALM] == pg.EDGE_BONE and g.edge_type[THUMB3, TOOL] == pg.EDGE_NONE
+    assert g.edge_type[INDEX2, INDEX2] == pg.EDGE_SELF
+    synergy = {(THUMB1, INDEX1), (THUMB2, INDEX2), (THUMB3, INDEX3)}
+    for u in range(N):
+        for v in range(N):
+            assert g.synergy_mask[u, v] == (u == v or (u, v) in synergy or (v, u) in synergy)
+
+
+def test_unreachable_nodes_clip_at_d_max():
+    graph = small_graph()
+    graph['bone_edges'] = np.array(BONES[:6])                # tool and object cut off
+    g = pg.PhysicalGraph(graph, d_max=5, d0=2)
+    assert g.hop_distance[TOOL, OBJECT] == 5 and g.hop_distance[TOOL, PALM] == 5
+    assert g.geometric_gate[TOOL, OBJECT] == 1
+
+
+def test_composite_bias_equals_formula(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(3, contacts=[(0, THUMB3, TOOL), (1, PALM, TOOL), (2, INDEX3, OBJECT), (2, THUMB3, INDEX3)])
+    got = policy.bias(obs['contact'], obs['pos'])
+    want = expected_bias(policy.bias, CFG, obs['contact'], obs['pos'])
+    assert got.shape == (3, CFG.n_heads, T + 1, T + 1)
+    torch.testing.assert_close(got.double(), want, atol=1e-5, rtol=1e-5)
+    # both palm tokens map to the palm node: identical rows and columns
+    torch.testing.assert_close(got[:, :, STATE_TOKEN], got[:, :, PALM_LINK_TOKEN])
+    torch.testing.assert_close(got[:, :, :, STATE_TOKEN], got[:, :, :, PALM_LINK_TOKEN])
+
+
+def test_pol_row_and_column(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
+    bias = policy.bias(obs['contact'], obs['pos'])
+    pol = policy.bias.pol_bias.detach()[None, :, None].expand(2, -1, T + 1)
+    torch.testing.assert_close(bias[:, :, 0, :], pol)
+    torch.testing.assert_close(bias[:, :, :, 0], pol)
+
+
+def test_contact_edge_appears_and_disappears(policy):
+    randomise_bias(policy.bias)
+    bias = policy.bias
+    obs = make_obs(1, contacts=[(0, THUMB3, TOOL), (0, PALM, OBJECT)])
+    with_contact = bias(obs['contact'], obs['pos'])
+    without = bias(torch.zeros_like(obs['contact']), obs['pos'])
+    b_edge, lam = bias.edge_table.detach(), bias.lambda_edge.detach()
+    tok = {node: [i + 1 for i, n in enumerate(TOKEN_NODE) if n == node] for node in range(N)}
+    diff = with_contact - without
+    expected = torch.zeros_like(diff)
+    for u, v, static_tau in [(THUMB3, TOOL, 0), (PALM, OBJECT, 1)]:       # contact overrides the bone
+        for i in tok[u]:
+            for j in tok[v]:
+                expected[0, :, i, j] = expected[0, :, j, i] = lam * (b_edge[:, 2] - b_edge[:, static_tau])
+    torch.testing.assert_close(diff, expected)
+    # the second call has no contact at all: back to the static edge types
+    torch.testing.assert_close(without.double(), expected_bias(bias, CFG, torch.zeros(1, N, N, dtype=torch.bool), obs['pos']),
+                               atol=1e-5, rtol=1e-5)
+
+
+def test_self_contact_is_ignored(policy):
+    bias = policy.bias
+    obs = make_obs(1)
+    diagonal = torch.eye(N, dtype=torch.bool)[None]
+    torch.testing.assert_close(bias(diagonal, obs['pos']), bias(obs['contact'], obs['pos']))
+
+
+def only(bias, keep):
+    """Zero every bias parameter except those named in keep (lambdas of kept terms stay 1)."""
+    with torch.no_grad():
+        for name, p in bias.named_parameters():
+            if name not in keep:
+                p.zero_()
+
+
+def test_geometric_term_is_gated(policy):
+    bias = policy.bias
+    only(bias, {'geometric_weight', 'lambda_geometric', 'log_sigma'})
+    with torch.no_grad():
+        bias.geometric_weight.copy_(torch.arange(1.0, CFG.n_heads + 1))
+    obs = make_obs(2)
+    got = bias(obs['contact'], obs['pos'])
+    sigma = CFG.sigma_init
+    for b in range(2):
+        for i in range(1, T + 1):
+            for j in range(1, T + 1):
+                u, v = TOKEN_NODE[i - 1], TOKEN_NODE[j - 1]
+                kappa = math.exp(-float(((obs['pos'][b, u] - obs['pos'][b, v]) ** 2).sum()) / (2 * sigma ** 2))
+                want = torch.arange(1.0, CFG.n_heads + 1) * kappa * (hop_by_bfs(u, v) > CFG.d0)
+                torch.testing.assert_close(got[b, :, i, j], want, atol=1e-6, rtol=1e-5)
+    assert got[:, :, token_of(THUMB3), token_of(INDEX3)].abs().min() > 0     # far on the graph, near in space
+    assert (got[:, :, token_of(THUMB1), token_of(TOOL)] == 0).all()          # hop 2 = d0: gated off
+
+
+def test_anatomical_bonus_only_on_its_heads(policy):
+    bias = policy.bias
+    only(bias, {'lambda_anatomical', 'alpha_serial', 'alpha_synergy'})
+    with torch.no_grad():
+        bias.lambda_anatomical.fill_(1.0)
+        bias.alpha_serial.fill_(2.0)
+        bias.alpha_synergy.fill_(3.0)
+    obs = make_obs(1)
+    got = bias(obs['contact'], obs['pos'])[0]                    # (H, T', T')
+    g = policy.graph
+    serial = g.lift(torch.nn.functional.pad(g.serial_mask, (0, 1, 0, 1)))
+    synergy = g.lift(torch.nn.functional.pad(g.synergy_mask, (0, 1, 0, 1)))
+    n_ser, n_syn = CFG.n_serial_heads, CFG.n_synergy_heads
+    for h in range(CFG.n_heads):
+        if h < n_ser:
+            torch.testing.assert_close(got[h], 2.0 * serial)
+        elif h < n_ser + n_syn:
+            torch.testing.assert_close(got[h], 3.0 * synergy)
+        else:
+            assert (got[h] == 0).all(), f'global head {h} got an anatomical bonus'
+    assert got[n_ser, token_of(THUMB3), token_of(INDEX3)] == 3.0 and got[0, token_of(THUMB3), token_of(INDEX3)] == 0
+
+
+def test_contacts_do_not_leak_between_samples(policy):
+    randomise_bias(policy.bias)
+    bias = policy.bias
+    obs = make_obs(3)
+    for b in range(3):                                           # contact in sample b only
+        contact = torch.zeros(3, N, N, dtype=torch.bool)
+        contact[b, THUMB3, TOOL] = contact[b, TOOL, THUMB3] = True
+        got = bias(contact, obs['pos'])
+        for other in range(3):
+            alone = bias(contact[other:other + 1], obs['pos'][other:other + 1])[0]
+            torch.testing.assert_close(got[other], alone)
+            changed = not torch.equal(got[other], bias(torch.zeros_like(contact), obs['pos'])[other])
+            assert changed == (other == b)
+
+
+def backward_all(model, obs):
+    mean, log_std, value = model(obs)
+    weights = torch.randn(mean.shape)
+    ((mean * weights).sum() + value.sum() + log_std.sum()).backward()
+    return [name for name, p in model.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
+
+
+def test_every_parameter_gets_a_gradient(policy):
+    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+    policy.update_normalizer(obs)
+    assert backward_all(policy, obs) == []
+    torch.manual_seed(0)
+    mlp = pg.MLPPolicy(obs['flat'].shape[1], A)
+    mlp.update_normalizer(obs)
+    assert backward_all(mlp, obs) == []
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    assert backward_all(no_bias, obs) == []
+
+
+def test_no_bias_ignores_contact_and_pos():
+    torch.manual_seed(0)
+    model = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    assert model.bias is None
+    obs = make_obs(3, contacts=[(0, THUMB3, TOOL)])
+    out = model(obs)
+    moved = dict(obs, contact=~obs['contact'], pos=obs['pos'] + 1.0)
+    bare = {'tokens': obs['tokens']}
+    for other in (model(moved), model(bare)):
+        for a, b in zip(out, other):
+            assert torch.equal(a, b)
+    # ... whereas the full model does use them
+    full = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    assert not torch.equal(full(obs)[2], full(moved)[2])
+
+
+def test_outputs_follow_a_batch_permutation(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(6, contacts=[(0, THUMB3, TOOL), (3, PALM, OBJECT), (5, INDEX3, TOOL)])
+    policy.update_normalizer(obs)
+    perm = torch.randperm(6)
+    mean, log_std, value = policy(obs)
+    p_mean, p_log_std, p_value = policy({k: v[perm] for k, v in obs.items()})
+    torch.testing.assert_close(p_mean, mean[perm], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(p_value, value[perm], atol=1e-6, rtol=1e-5)
+    assert mean.shape == (6, A) and log_std.shape == (A,) and value.shape == (6,)
+
+
+@pytest.mark.parametrize('use_bias', [True, False])
+def test_sdpa_equals_explicit_attention(use_bias):
+    torch.manual_seed(0)
+    model = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=use_bias))
+    if use_bias:
+        randomise_bias(model.bias)
+    obs = make_obs(4, contacts=[(1, THUMB3, TOOL)])
+    model.update_normalizer(obs)
+    mean, _, value = model(obs)
+    mean2, _, value2, info = model(obs, return_attention=True)
+    torch.testing.assert_close(mean2, mean, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(value2, value, atol=1e-5, rtol=1e-5)
+    assert len(info['attention']) == CFG.n_layers
+    for attention in info['attention']:
+        assert attention.shape == (4, CFG.n_heads, T + 1, T + 1)
+        torch.testing.assert_close(attention.sum(-1), torch.ones(4, CFG.n_heads, T + 1))
+    if use_bias:
+        torch.testing.assert_close(info['bias'], model.bias(obs['contact'], obs['pos']))
+    else:
+        assert info['bias'] is None
+
+
+def test_running_norm_matches_numpy():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, size=(n, 4, 3)) for n in (5, 17, 1, 40)]
+    norm = pg.RunningNorm((4, 3))
+    for x in batches:
+        norm.update(torch.as_tensor(x, dtype=torch.float32))
+    data = np.concatenate(batches).astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(norm.mean.numpy(), data.mean(0), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(norm.var.numpy(), data.var(0), rtol=1e-10, atol=1e-10)
+    assert norm.count.item() == len(data)
+    x = torch.as_tensor(batches[0], dtype=torch.float32) * 10
+    want = np.clip((x.numpy() - data.mean(0)) / np.sqrt(data.var(0) + pg.NORM_EPS), -pg.NORM_CLIP, pg.NORM_CLIP)
+    np.testing.assert_allclose(norm(x).numpy(), want, rtol=1e-5, atol=1e-5)
+    assert norm(x).dtype == torch.float32
+
+
+def test_normaliser_is_in_the_checkpoint(policy):
+    obs = make_obs(8)
+    policy.update_normalizer(obs)
+    state = policy.state_dict()
+    assert 'token_norm.mean' in state and 'token_norm.count' in state
+    assert not any(k.startswith('graph.') for k in state)       # graph buffers follow from the graph
+    fresh = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    fresh.load_state_dict(state)
+    for a, b in zip(policy(obs), fresh(obs)):
+        assert torch.equal(a, b)
+
+
+def test_parameter_count_and_presets():
+    for name, cfg in pg.PRESETS.items():
+        model = pg.PhysGraphPolicy(small_graph(), A, cfg)
+        assert model.num_parameters() == pg.count_parameters(model) > 0
+        assert cfg.n_serial_heads + cfg.n_synergy_heads <= cfg.n_heads
+
+
+def test_synergy_stays_within_one_hand():
+    names = ['rh_palm', 'rh_thumb1', 'rh_index1', 'lh_palm', 'lh_thumb1', 'lh_index1', 'tool', 'object']
+    graph = dict(node_names=names, bone_edges=[(0, 1), (0, 2), (3, 4), (3, 5), (6, 0), (6, 3), (7, 0), (7, 3), (6, 7)],
+                 node_finger=[-1, 0, 1, -1, 0, 1, -1, -1], node_level=[0, 1, 1, 0, 1, 1, -1, -1],
+                 node_side=[0, 0, 0, 1, 1, 1, -1, -1], token_type=[0, 0, 0, 1, 1, 1, 2, 3],
+                 token_type_names=['rh_link', 'lh_link', 'tool', 'object'], token_node=list(range(8)),
+                 token_dim=[3, 3, 2, 2])
+    g = pg.PhysicalGraph(graph, d_max=5, d0=2)
+    want = torch.eye(8)
+    want[1, 2] = want[2, 1] = want[4, 5] = want[5, 4] = 1      # thumb1-index1 within each hand only
+    assert torch.equal(g.synergy_mask, want)
+    assert g.hop_distance[1, 5] == 4                            # rh_thumb1 - rh_palm - tool - lh_palm - lh_index1
+
+
+# ==============================================================================================
+# env.py: the batched MuJoCo environment
+# ==============================================================================================
+
+@pytest.fixture(scope="module")
+def replay_env():
+    return envlib.Env("spread_bread", "artimano", num_envs=4, seed=0, random_start=False)
+
+
+def test_graph_is_derived_from_the_mjcf_body_tree(replay_env):
+    e, g = replay_env, replay_env.graph
+    m = e.model
+    names = g["node_names"]
+    assert len(names) == 34 and names[-2:] == ["spoon", "bread"]
+    assert names[0] == "rh_palm" and names[16] == "lh_palm"
+    # Every parent-child pair of hand bodies in the compiled model is a bone edge, and nothing else
+    # except the tool/object links to both palms and to each other.
+    expected = set()
+    for i, n in enumerate(names[:-2]):
+        parent = m.body(int(m.body_parentid[m.body(n).id])).name
+        if parent in names:
+            expected.add(frozenset((names.index(parent), i)))
+    palms = [names.index("rh_palm"), names.index("lh_palm")]
+    expected |= {frozenset((p, 32)) for p in palms} | {frozenset((p, 33)) for p in palms} | {frozenset((32, 33))}
+    assert {frozenset(e) for e in g["bone_edges"].tolist()} == expected
+    assert len(expected) == 2 * 15 + 5
+    levels = dict(zip(names, g["node_level"]))
+    assert levels["rh_palm"] == 0 and levels["lh_index1"] == 1 and levels["rh_thumb2"] == 2 and levels["lh_pinky3"] == 3
+    assert levels["spoon"] == -1 and levels["bread"] == -1
+    fingers = dict(zip(names, g["node_finger"]))
+    assert fingers["rh_thumb3"] == 0 and fingers["lh_pinky1"] == 4 and fingers["rh_palm"] == -1
+    assert list(g["node_side"][:16]) == [0] * 16 and list(g["node_side"][16:32]) == [1] * 16
+    # Tokens: state + 16 links per hand, then tool and object; state tokens map to their palm.
+    assert len(g["token_type"]) == 36
+    assert g["token_node"][0] == palms[0] and g["token_node"][17] == palms[1]
+    assert g["token_type_names"][g["token_type"][0]] == "rh_state" and g["token_type_names"][g["token_type"][-1]] == "object"
+
+
+def test_reference_never_puts_a_hand_link_5mm_inside_tool_or_object():
+    task = tasks.get("spread_bread")
+    ref = envlib.load_reference(task, "artimano")
+    model = envlib.build_spec(task, "artimano", sensors=False).compile()
+    data = mujoco.MjData(model)
+    hjs = [envlib.hand_joints(model, s) for s in envlib.SIDES]
+    hands = {model.body(n).id for n in envlib.hand_link_names(model)}
+    parts = {model.body("spoon").id, model.body("bread").id}
+    deepest = 0.0
+    for frame in range(0, len(ref["ctrl"]), 5):
+        data.qpos[:] = envlib._hand_state_qpos(model, hjs, ref, frame)
+        mujoco.mj_forward(model, data)
+        deepest = max(deepest, envlib._hand_part_penetration(model, data, hands, parts))
+    assert deepest <= envlib.MAX_PENETRATION
+    # The grasp is real: the right hand touches the spoon, the left the bread, and spoon meets bread.
+    touching = {(model.body(model.geom_bodyid[c.geom[0]]).name, model.body(model.geom_bodyid[c.geom[1]]).name)
+                for c in data.contact[: data.ncon]}
+    assert any("spoon" in p and any(n.startswith("rh_") for n in p) for p in touching)
+    assert any("bread" in p and any(n.startswith("lh_") for n in p) for p in touching)
+
+
+def _contact_pairs_from_mujoco(e, data):
+    names = e.graph["node_names"]
+    node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    pairs = set()
+    for c in data.contact[: data.ncon]:
+        a, b = node_of_body.get(int(e.model.geom_bodyid[c.geom[0]])), node_of_body.get(int(e.model.geom_bodyid[c.geom[1]]))
+        if a is None or b is None:
+            continue
+        if {names[a].startswith(("rh_", "lh_")), names[b].startswith(("rh_", "lh_"))} == {True}:
+            continue  # hands never collide with themselves
+        pairs.add(frozenset((a, b)))
+    return pairs
+
+
+def test_contact_matrix_matches_mujoco_contact_list(replay_env):
+    e = replay_env
+    obs = e.reset()
+    checked = 0
+    for step in range(70):
+        obs, *_ = e.step(torch.zeros(e.num_envs, e.num_actions))
+        if step % 10 != 9:
+            continue
+        for i in range(e.num_envs):
+            contact = obs["contact"][i]
+            assert torch.equal(contact, contact.T)
+            ours = {frozenset(p) for p in torch.nonzero(contact).tolist()}
+            theirs = _contact_pairs_from_mujoco(e, e.data(i))
+            assert ours == theirs
+            checked += len(theirs)
+    assert checked > 0  # the replay does make contacts (grasp, bread under the left palm, spoon on bread)
+
+
+def test_contact_force_matches_mj_contact_force(replay_env):
+    e = replay_env
+    e.reset()
+    for _ in range(20):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+    data = e.data(0)
+    node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    net = {}
+    for j, c in enumerate(data.contact[: data.ncon]):
+        a, b = node_of_body.get(int(e.model.geom_bodyid[c.geom[0]])), node_of_body.get(int(e.model.geom_bodyid[c.geom[1]]))
+        if a is None or b is None:
+            continue
+        f = np.zeros(6)
+        mujoco.mj_contactForce(e.model, data, j, f)
+        world = c.frame.reshape(3, 3).T @ f[:3]  # contact frame -> world
+        sign = 1.0 if (a, b) in {(int(x), int(y)) for x, y in zip(e.pair_a, e.pair_b)} else -1.0
+        key = (min(a, b), max(a, b))
+        net[key] = net.get(key, 0) + sign * world
+    for k, (a, b) in enumerate(zip(e.pair_a, e.pair_b)):
+        expected = np.linalg.norm(net.get((min(a, b), max(a, b)), np.zeros(3)))
+        assert e._force[0, k] == pytest.approx(expected, rel=1e-4, abs=1e-4)
+
+
+def test_zero_actions_replay_the_reference_for_a_second(replay_env):
+    e = replay_env
+    e.reset()
+    part_err, link_err = [], []
+    for _ in range(60):
+        _, reward, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+        assert not terminated.any() and not truncated.any()
+        _, _, err = e._reward_and_errors()
+        part_err.append(err["part"].max())
+        link_err.append(err["link"].mean())
+    assert max(part_err) < 0.01  # tool and object within 1 cm of the reference
+    assert np.mean(link_err) < 0.005  # hand links within 5 mm on average
+    assert (e._force @ e.own_part_sensor.T > 0).all()  # both hands still hold their parts
+
+
+def test_reward_terms_on_known_states(replay_env):
+    e = replay_env
+    e.reset()  # exactly at reference frame 0
+    e._vel = np.zeros((e.num_envs, len(e.node_body), 3))
+    reward, terms, err = e._reward_and_errors()
+    assert np.allclose(err["link"], 0, atol=1e-9) and np.allclose(err["part"], 0, atol=1e-9)
+    assert terms["wrist_pos"] == pytest.approx(2 * envlib.REWARD_WRIST_POS[0])
+    assert terms["fingertips"] == pytest.approx(2 * sum(w for w, _ in envlib.REWARD_TIP.values()))
+    assert terms["part_pos"] == pytest.approx(2 * envlib.REWARD_PART_POS[0])
+    # Move the spoon 1 cm along x: its position term falls to 5 exp(-80 * 0.01).
+    adr = e.part_qpos[0]
+    e._qpos[:, adr] += 0.01
+    e.batch.forward()
+    _, terms, err = e._reward_and_errors()
+    assert err["part"][:, 0] == pytest.approx(0.01, abs=1e-9)
+    expected = envlib.REWARD_PART_POS[0] * (np.exp(-envlib.REWARD_PART_POS[1] * 0.01) + 1.0)
+    assert terms["part_pos"] == pytest.approx(expected)
+
+
+def test_episode_metrics_average_errors_over_frames(replay_env):
+    e = replay_env
+    e.reset()
+    e._sums[:] = 0
+    sums = np.zeros(4)
+    for _ in range(5):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+        _, _, err = e._reward_and_errors()
+        sums += [err["part"][0].mean() * 100, np.rad2deg(err["part_rot"][0]).mean(), err["link"][0].mean() * 100,
+                 err["tip"][0].mean() * 100]
+    metrics = e._finish(np.array([0]), np.array([False]))
+    for k, name in enumerate(("E_t", "E_r", "E_j", "E_ft")):
+        assert metrics[name][0] == pytest.approx(sums[k] / 5)
+
+
+def test_fixed_seed_gives_identical_observations():
+    a = envlib.Env(num_envs=3, seed=7)
+    b = envlib.Env(num_envs=3, seed=7)
+    oa, ob = a.reset(), b.reset()
+    assert (a.frame == b.frame).all()
+    for _ in range(3):
+        act = torch.full((3, a.num_actions), 0.3)
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+    for k in oa:
+        assert torch.equal(oa[k], ob[k])
+    assert torch.equal(ra, rb)
+
+
+def test_bad_actions_raise_and_step_nothing(replay_env):
+    e = replay_env
+    e.reset()
+    qpos, frame = e._qpos.copy(), e.frame.copy()
+    with pytest.raises(ValueError, match="shape"):
+        e.step(torch.zeros(e.num_envs, e.num_actions + 1))
+    bad = torch.zeros(e.num_envs, e.num_actions)
+    bad[1, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        e.step(bad)
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError):
+        e.step(bad)
+    assert np.array_equal(e._qpos, qpos) and np.array_equal(e.frame, frame)
+
+
+def test_diverging_env_is_reset_and_the_others_carry_on(replay_env):
+    e = replay_env
+    e.reset()
+    for _ in range(3):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+    e._qvel[2, :] = 1e9  # blow up env 2
+    obs, reward, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+    assert info["diverged"] == 1
+    assert terminated[2] and not terminated[[0, 1, 3]].any()
+    assert e.steps[2] == 0 and (e.steps[[0, 1, 3]] == 4).all()
+    assert all(torch.isfinite(v.float()).all() for v in obs.values())
+    assert torch.isfinite(reward).all()
+
+
+# ==============================================================================================
+# ppo.py: training, checkpoints, command line
+# ==============================================================================================
+
+TINY = ["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
+        "--policy", "mlp", "--checkpoint-every", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    assert ppo.main(TINY + ["--steps", "64", "--out", out]) == 0
+    return out
+
+
+def test_two_iterations_write_csv_and_checkpoint(tiny_run, capsys):
+    with open(os.path.join(tiny_run, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [32, 64]
+    assert all(float(r["steps_per_s"]) > 0 for r in rows)
+    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
+    assert ckpt["state"]["env_steps"] == 64 and ckpt["state"]["iteration"] == 2
+    assert {"policy", "value_norm", "optimizer", "rng", "args", "meta"} <= set(ckpt)
+    assert "flat_norm.mean" in ckpt["policy"] and ckpt["policy"]["flat_norm.count"] > 0  # normaliser saved
+    assert not any(f.endswith(".tmp") for f in os.listdir(tiny_run))  # written atomically
+
+
+def test_resume_continues_the_step_count(tiny_run):
+    assert ppo.main(["--resume", tiny_run, "--steps", "96"]) == 0
+    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
+    assert ckpt["state"]["env_steps"] == 96 and ckpt["state"]["iteration"] == 3
+    with open(os.path.join(tiny_run, "progress.csv")) as f:
+        assert [int(r["env_steps"]) for r in csv.DictReader(f)] == [32, 64, 96]
+
+
+def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
+    args, _ = ppo.parse_args(["--eval", os.path.join(tiny_run, "checkpoint.pt")])
+    policy, saved, env = ppo.load_for_eval(args.eval, args)
+    again, _, _ = ppo.load_for_eval(args.eval, args)
+    obs = env.reset()
+    for a, b in zip(policy(obs), again(obs)):
+        assert torch.equal(a, b)
+    ckpt = torch.load(args.eval, weights_only=False)
+    assert torch.equal(policy.flat_norm.mean, ckpt["policy"]["flat_norm.mean"])
+
+
+def test_eval_prints_the_table(tiny_run, capsys):
+    assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "| policy | start | SR |" in out
+    for row in ("| mlp | frame 0 |", "| mlp | random |", "| zero-action replay | frame 0 |", "| zero-action replay | random |"):
+        assert row in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "juggle"], "unknown task 'juggle'; valid tasks: spread_bread"),
+    (["--hand", "robotiq"], "unknown hand 'robotiq'; valid hands: artimano"),
+    (["--policy", "lstm"], "unknown policy 'lstm'; valid policies: physgraph, nobias, mlp"),
+    (["--envs", "0"], "--envs must be a positive number"),
+    (["--envs", "-3"], "--envs must be a positive number"),
+    (["--eval", "/nonexistent/checkpoint.pt"], "checkpoint not found: /nonexistent/checkpoint.pt"),
+])
+def test_bad_input_exits_2_with_one_line(argv, message, capsys):
+    assert ppo.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_checkpoint_for_another_policy_is_refused(tiny_run, capsys):
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
+
+
+def test_command_line_exit_code():
+    result = subprocess.run([sys.executable, "ppo.py", "--task", "nope"], capture_output=True, text=True,
+                            cwd=os.path.dirname(os.path.abspath(ppo.__file__)))
+    assert result.returncode == 2 and "valid tasks" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, capsys):
+    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
+    other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
+    torch.save(other_graph, tmp_path / "graph.pt")
+    assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
+    assert "trained on another graph" in capsys.readouterr().err
+    run = tmp_path / "other_task"
+    run.mkdir()
+    torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
+    assert ppo.main(["--resume", str(run)]) == 2
+    assert "is for hand 'shadow', not 'artimano'" in capsys.readouterr().err
