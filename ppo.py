@@ -51,6 +51,7 @@ class Args:
     epochs: int = field(default=4, metadata={"help": "PPO epochs over each rollout"})
     minibatch: int = field(default=512, metadata={"help": "samples per gradient step"})
     lr: float = field(default=5e-4, metadata={"help": "initial learning rate (adapted by KL)"})
+    lr_max: float = field(default=1e-3, metadata={"help": "ceiling of the KL-adapted learning rate, annealed to 0 over the budget"})
     kl_target: float = field(default=0.002, metadata={"help": "KL per action dimension per epoch that the learning rate aims at"})
     log_std_init: float = field(default=-2.0, metadata={"help": "initial log std of the Gaussian policy (all policies)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
@@ -61,8 +62,9 @@ class Args:
     bounds_coef: float = field(default=1e-3, metadata={"help": "penalty on action means beyond +-1.1"})
     max_grad_norm: float = field(default=1.0, metadata={"help": "gradient clipping norm"})
     checkpoint_every: int = field(default=10, metadata={"help": "iterations between checkpoints"})
-    eval_episodes: int = field(default=32, metadata={"help": "episodes per row of the evaluation table"})
+    eval_episodes: int = field(default=64, metadata={"help": "episodes per row of the evaluation table"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
+    physics_threads: int = field(default=2, metadata={"help": "MuJoCo batch threads"})
 
 
 def parse_args(argv=None):
@@ -212,7 +214,7 @@ def train(args):
         run_dir = args.resume
         resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     os.makedirs(run_dir, exist_ok=True)
-    env = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=args.seed)
+    env = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=args.seed, nthread=args.physics_threads)
     device = torch.device(args.device)
     policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
     value_norm = ValueNorm().to(device)
@@ -236,13 +238,19 @@ def train(args):
         with open(csv_path, "w", newline="") as f:
             csv.writer(f).writerow(columns)
     B, T, A = args.envs, args.horizon, env.num_actions
+    start_steps = state["env_steps"]
     obs = env.reset()
     start, episode_lengths, recent_success = time.time(), [], []
 
+    def progress():
+        """Share of the budget (minutes or steps, whichever runs out first) used so far."""
+        used = (time.time() - start) / (args.minutes * 60)
+        if args.steps:
+            used = max(used, (state["env_steps"] - start_steps) / max(args.steps - start_steps, 1))
+        return used
+
     def budget_left():
-        if args.steps and state["env_steps"] >= args.steps:
-            return False
-        return (time.time() - start) < args.minutes * 60
+        return progress() < 1.0 and not (args.steps and state["env_steps"] >= args.steps)
 
     try:
         while budget_left():
@@ -287,6 +295,9 @@ def train(args):
             returns = advantages + values[:-1]
             value_norm.update(returns)
             # -- PPO update -----------------------------------------------------------------------
+            # The KL rule adapts the learning rate under a ceiling that anneals linearly to zero
+            # over the budget (late updates settle instead of undoing what was learnt).
+            lr_cap = args.lr_max * max(1.0 - progress(), 0.02)
             flat_obs = {k: torch.cat([o[k] for o in buf["obs"]]) for k in buf["obs"][0]}
             with torch.no_grad():
                 policy.update_normalizer(flat_obs)
@@ -324,7 +335,8 @@ def train(args):
                 if kl_per_dim > 2 * args.kl_target:
                     state["lr"] = max(state["lr"] / 1.5, 1e-6)
                 elif kl_per_dim < 0.5 * args.kl_target:
-                    state["lr"] = min(state["lr"] * 1.5, 1e-2)
+                    state["lr"] = state["lr"] * 1.5
+                state["lr"] = min(state["lr"], lr_cap)
                 for group in optimizer.param_groups:
                     group["lr"] = state["lr"]
             state["iteration"] += 1
