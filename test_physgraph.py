@@ -692,3 +692,19 @@ def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, cap
     torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
     assert ppo.main(["--resume", str(run)]) == 2
     assert "is for hand 'shadow', not 'artimano'" in capsys.readouterr().err
+
+
+def test_short_training_run_improves_and_beats_the_replay(tmp_path):
+    """About a minute of PPO (the MLP, the fastest policy): the mean reward rises above the first
+    iteration's, and the trained policy tracks the reference from frame 0 to its end, where the
+    zero-action replay lets the spoon roll out of its 30 degree limit."""
+    out = str(tmp_path / "short")
+    assert ppo.main(["--policy", "mlp", "--envs", "64", "--steps", "40960", "--eval-episodes", "2", "--out", out]) == 0
+    with open(os.path.join(out, "progress.csv")) as f:
+        rewards = [float(r["mean_reward"]) for r in csv.DictReader(f)]
+    assert len(rewards) == 20 and np.mean(rewards[-3:]) > rewards[0]
+    args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
+    policy, saved, _ = ppo.load_for_eval(args.eval, args)
+    trained = ppo.evaluate(policy, saved, episodes=1, random_start=False)
+    replay = ppo.evaluate(None, saved, episodes=1, random_start=False)
+    assert replay["success"] == 0.0 and trained["success"] == 1.0
