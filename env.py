@@ -8,7 +8,8 @@
 What happens here, top to bottom:
 1. Scene assembly (MjSpec): a table, the right and left hand MJCF from hands/, the task's tool
    (right hand) and object (left hand) with free joints, and one contact sensor per monitored
-   pair (every hand link with the tool and with the object, and tool with object).
+   pair (every hand link with the tool and with the object, and tool with object) for contact,
+   and one for its net force.
 2. The physical graph, derived from the hands' MJCF body tree: bodies are nodes, parent-child
    pairs are bone edges, depth below the palm is the anatomical level; tool and object nodes are
    linked to both palms and to each other. Handed to the policy as plain arrays (`env.graph`).
@@ -199,18 +200,21 @@ def build_spec(task, hand, sensors=True):
         for geom in body.geoms:
             geom.contype, geom.conaffinity, geom.condim = 2, 3, 4
             geom.friction = [1.0, 0.01, 0.001]
-    if sensors:
+    if sensors:  # two per pair: contact found (position stage) and net force (acceleration stage)
         for a, b in monitored_pairs(spec, task):
-            spec.add_sensor(name=f"contact_{a}_{b}", type=mujoco.mjtSensor.mjSENS_CONTACT,
-                            objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
-                            reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b,
-                            intprm=[CONTACT_DATA_FOUND_FORCE, CONTACT_REDUCE_NETFORCE, 1])
+            for name, data, reduce in (("found", CONTACT_DATA_FOUND, CONTACT_REDUCE_MINDIST),
+                                       ("force", CONTACT_DATA_FOUND_FORCE, CONTACT_REDUCE_NETFORCE)):
+                spec.add_sensor(name=f"{name}_{a}_{b}", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                                objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
+                                reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b, intprm=[data, reduce, 1])
     return spec
 
 
-CONTACT_DATA_FOUND_FORCE = 3  # data="found force": 1 flag + 3 force values per sensor
+CONTACT_DATA_FOUND = 1  # data="found": the number of contacts of the pair
+CONTACT_DATA_FOUND_FORCE = 3  # data="found force": count + 3 force values
+CONTACT_REDUCE_MINDIST = 1  # reduce="mindist": computed at the position stage, so always current
 CONTACT_REDUCE_NETFORCE = 3  # reduce="netforce": the net force over all contacts of the pair
-CONTACT_SENSOR_DIM = 4
+CONTACT_FORCE_DIM = 4
 LINK_NAME = re.compile(r"^(rh|lh)_(palm|thumb|index|middle|ring|pinky)(\d?)$")
 
 
@@ -582,7 +586,8 @@ class Env:
         pairs = monitored_pairs(m, task)
         self.pair_a = np.array([names.index(a) for a, _ in pairs])
         self.pair_b = np.array([names.index(b) for _, b in pairs])
-        self.sensor_adr = np.array([m.sensor_adr[m.sensor(f"contact_{a}_{b}").id] for a, b in pairs])
+        self.found_adr = np.array([m.sensor_adr[m.sensor(f"found_{a}_{b}").id] for a, b in pairs])
+        self.force_adr = np.array([m.sensor_adr[m.sensor(f"force_{a}_{b}").id] for a, b in pairs])
         # Sensor -> link incidence (K, L): contact flag and force per hand link.
         self.sensor_link = np.zeros((len(pairs), self.num_links))
         hand_pairs = self.pair_a < self.num_links
@@ -635,7 +640,11 @@ class Env:
         actions = self._check_actions(actions)
         nxt = np.minimum(self.frame + 1, self.num_frames - 1)
         self._ctrl[:] = self.ref["ctrl"][nxt] + actions * self.action_scale
-        self.batch.step(nstep=SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_ACC)
+        # Position and velocity stages at the new state come free in a persistent batch: node
+        # poses and contacts are current. Contact forces are those the solver applied in the last
+        # substep; recomputing them at the new state (mjSTAGE_ACC) would cost a constraint solve
+        # (15-20% of a step) for controls that are never applied.
+        self.batch.step(nstep=SUBSTEPS, stage=mujoco.mjtStage.mjSTAGE_VEL)
         self.frame, self.steps = nxt, self.steps + 1
         # MuJoCo resets an unstable simulation itself and counts a warning: catch both cases.
         unstable = self.batch.warning[:, UNSTABLE_WARNINGS, 1].sum(1)
@@ -702,9 +711,10 @@ class Env:
         prev = np.where(self._prev_pos_valid[rows, None, None], self._prev_pos[rows], pos)
         vel = (pos - prev) * tasks.FPS  # (B, N, 3) finite-difference velocity over the control step
         self._prev_pos[rows], self._prev_pos_valid[rows], self._vel[rows] = pos, True, vel
-        sensor = self._sensordata[rows][:, self.sensor_adr[:, None] + np.arange(CONTACT_SENSOR_DIM)]  # (B, K, 4)
-        found = sensor[..., 0] > 0  # (B, K)
-        force = np.linalg.norm(sensor[..., 1:], axis=-1) * found  # (B, K) newtons
+        sensordata = self._sensordata[rows]
+        found = sensordata[:, self.found_adr] > 0  # (B, K) contacts of the current state
+        force_sensor = sensordata[:, self.force_adr[:, None] + np.arange(1, CONTACT_FORCE_DIM)]  # (B, K, 3)
+        force = np.linalg.norm(force_sensor, axis=-1)  # (B, K) newtons, applied in the last substep
         self._force[rows] = force
         contact = np.zeros((B, L + 2, L + 2), bool)
         contact[:, self.pair_a, self.pair_b] = found

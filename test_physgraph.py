@@ -484,13 +484,10 @@ def test_contact_matrix_matches_mujoco_contact_list(replay_env):
     assert checked > 0  # the replay does make contacts (grasp, bread under the left palm, spoon on bread)
 
 
-def test_contact_force_matches_mj_contact_force(replay_env):
-    e = replay_env
-    e.reset()
-    for _ in range(20):
-        e.step(torch.zeros(e.num_envs, e.num_actions))
-    data = e.data(0)
+def _net_forces(e, data):
+    """Net contact force (world) per monitored pair from MuJoCo's contact list and mj_contactForce."""
     node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    sensor_pairs = {(int(x), int(y)) for x, y in zip(e.pair_a, e.pair_b)}
     net = {}
     for j, c in enumerate(data.contact[: data.ncon]):
         a, b = node_of_body.get(int(e.model.geom_bodyid[c.geom[0]])), node_of_body.get(int(e.model.geom_bodyid[c.geom[1]]))
@@ -499,12 +496,28 @@ def test_contact_force_matches_mj_contact_force(replay_env):
         f = np.zeros(6)
         mujoco.mj_contactForce(e.model, data, j, f)
         world = c.frame.reshape(3, 3).T @ f[:3]  # contact frame -> world
-        sign = 1.0 if (a, b) in {(int(x), int(y)) for x, y in zip(e.pair_a, e.pair_b)} else -1.0
+        sign = 1.0 if (a, b) in sensor_pairs else -1.0
         key = (min(a, b), max(a, b))
         net[key] = net.get(key, 0) + sign * world
-    for k, (a, b) in enumerate(zip(e.pair_a, e.pair_b)):
-        expected = np.linalg.norm(net.get((min(a, b), max(a, b)), np.zeros(3)))
-        assert e._force[0, k] == pytest.approx(expected, rel=1e-4, abs=1e-4)
+    return np.array([np.linalg.norm(net.get((min(a, b), max(a, b)), np.zeros(3))) for a, b in zip(e.pair_a, e.pair_b)])
+
+
+def test_contact_force_matches_mj_contact_force(replay_env):
+    """Forces are those the solver applied in the step's last substep: replay the step with
+    plain mj_step on a copy and sum mj_contactForce over each pair's contacts there."""
+    e = replay_env
+    e.reset()
+    for _ in range(20):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+    copy = e.data(0)
+    e.step(torch.zeros(e.num_envs, e.num_actions))
+    copy.ctrl[:] = e._ctrl[0]
+    for _ in range(envlib.SUBSTEPS - 1):
+        mujoco.mj_step(e.model, copy)
+    mujoco.mj_forward(e.model, copy)  # the forward pass of the last substep
+    expected = _net_forces(e, copy)
+    assert expected.max() > 1.0  # the grasp squeezes the spoon
+    np.testing.assert_allclose(e._force[0], expected, rtol=1e-3, atol=1e-3)
 
 
 def test_zero_actions_replay_the_reference_for_a_second(replay_env):
