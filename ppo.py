@@ -169,19 +169,32 @@ def check_compatible(ckpt, args, env, path):
 # ---------------------------------------------------------------------------------------------
 # Evaluation: SR, E_t, E_r, E_j, E_ft over the first episode of every env
 
+class ReplayPolicy(nn.Module):
+    """Zero residual actions, i.e. the reference itself; with `log_std` and sampling, the
+    reference plus the same action noise as a policy of that log_std."""
+
+    def __init__(self, log_std):
+        super().__init__()
+        self.register_buffer("log_std", log_std.detach().clone())
+
+    def forward(self, obs):
+        batch = obs["tokens"].shape[0]
+        return obs["tokens"].new_zeros(batch, len(self.log_std)), self.log_std, obs["tokens"].new_zeros(batch)
+
+
 @torch.no_grad()
-def evaluate(policy, args, episodes, random_start, seed=1234):
-    """Mean metrics over `episodes` episodes (one per env); policy=None replays the reference."""
+def evaluate(policy, args, episodes, random_start, seed=1234, sample=False):
+    """Mean metrics over `episodes` episodes (one per env, its first episode). Actions are the
+    policy's means, or with `sample` drawn from it as in training."""
     env = envlib.Env(args.task, args.hand, num_envs=episodes, seed=seed, random_start=random_start)
     obs, finished = env.reset(), {}
     device = torch.device(args.device)
+    generator = torch.Generator(device).manual_seed(seed)
     for _ in range(env.num_frames + 1):
-        if policy is None:
-            action = torch.zeros(episodes, env.num_actions)
-        else:
-            mean, _, _ = policy({k: v.to(device) for k, v in obs.items()})
-            action = mean.clamp(-1, 1).cpu()
-        obs, _, _, _, info = env.step(action)
+        mean, log_std, _ = policy({k: v.to(device) for k, v in obs.items()})
+        if sample:
+            mean = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=device)
+        obs, _, _, _, info = env.step(mean.clamp(-1, 1).cpu())
         if "episode" in info:
             ep = info["episode"]
             for j, i in enumerate(ep["env_ids"]):
@@ -193,11 +206,18 @@ def evaluate(policy, args, episodes, random_start, seed=1234):
 
 
 def evaluation_table(policy, args, label):
-    lines = ["| policy | start | SR | E_t (cm) | E_r (deg) | E_j (cm) | E_ft (cm) |",
+    """The policy with mean and with sampled actions, beside the zero-action replay with and
+    without the same action noise (noise alone can steady a grasp: the fair floor for sampled
+    actions is the noisy replay)."""
+    policy = policy.to(torch.device(args.device)).eval()
+    replay = ReplayPolicy(policy.log_std).to(torch.device(args.device))
+    lines = ["| actions | start | SR | E_t (cm) | E_r (deg) | E_j (cm) | E_ft (cm) |",
              "|---|---|---|---|---|---|---|"]
-    for name, pol in ((label, policy), ("zero-action replay", None)):
+    rows = ((f"{label}, mean", policy, False), ("zero-action replay", replay, False),
+            (f"{label}, sampled", policy, True), ("replay + the same noise", replay, True))
+    for name, pol, sample in rows:
         for start, random_start in (("frame 0", False), ("random", True)):
-            m = evaluate(pol, args, args.eval_episodes, random_start)
+            m = evaluate(pol, args, args.eval_episodes, random_start, sample=sample)
             lines.append(f"| {name} | {start} | {m['success']:.2f} | {m['E_t']:.2f} | {m['E_r']:.1f} | "
                          f"{m['E_j']:.2f} | {m['E_ft']:.2f} |")
     return "\n".join(lines)

@@ -662,8 +662,9 @@ def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
 def test_eval_prints_the_table(tiny_run, capsys):
     assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
     out = capsys.readouterr().out
-    assert "| policy | start | SR |" in out
-    for row in ("| mlp | frame 0 |", "| mlp | random |", "| zero-action replay | frame 0 |", "| zero-action replay | random |"):
+    assert "| actions | start | SR |" in out
+    for row in ("| mlp, mean | frame 0 |", "| mlp, mean | random |", "| zero-action replay | frame 0 |",
+                "| zero-action replay | random |", "| mlp, sampled | random |", "| replay + the same noise | random |"):
         assert row in out
 
 
@@ -719,5 +720,5 @@ def test_short_training_run_improves_and_beats_the_replay(tmp_path):
     args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
     policy, saved, _ = ppo.load_for_eval(args.eval, args)
     trained = ppo.evaluate(policy, saved, episodes=1, random_start=False)
-    replay = ppo.evaluate(None, saved, episodes=1, random_start=False)
+    replay = ppo.evaluate(ppo.ReplayPolicy(policy.log_std), saved, episodes=1, random_start=False)
     assert replay["success"] == 0.0 and trained["success"] == 1.0
