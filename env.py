@@ -601,7 +601,6 @@ class Env:
             self.action_scale[hj.ctrl[hj.wrist[:3]]] = ACTION_SCALE_WRIST_POS
             self.action_scale[hj.ctrl[hj.wrist[3:]]] = ACTION_SCALE_WRIST_ROT
             self.action_scale[hj.ctrl[hj.finger]] = ACTION_SCALE_FINGER
-        self.num_joints = len(self.hjs[0].finger)
         self.link_slices, link_dim = link_layout()
         self.state_slices, state_dim = state_layout(len(self.hjs[0].names))
         self.part_slices, part_dim = part_layout()
@@ -637,6 +636,11 @@ class Env:
         return data
 
     def step(self, actions):
+        """actions (B, A) in [-1, 1] (clipped), residuals on the next reference frame's PD targets.
+        Returns obs, reward (B,), terminated (B,) failure or divergence, truncated (B,) end of
+        the reference, info: reward_terms {name: (B,)}, diverged (count), and when some env
+        finished: episode (metrics of the finished envs, with their env_ids) and final_obs (the
+        observation of every env before the finished ones were reset)."""
         actions = self._check_actions(actions)
         nxt = np.minimum(self.frame + 1, self.num_frames - 1)
         self._ctrl[:] = self.ref["ctrl"][nxt] + actions * self.action_scale
