@@ -53,7 +53,7 @@ class Args:
     lr: float = field(default=5e-4, metadata={"help": "initial learning rate (adapted by KL)"})
     lr_max: float = field(default=1e-3, metadata={"help": "ceiling of the KL-adapted learning rate, annealed to 0 over the budget"})
     kl_target: float = field(default=0.002, metadata={"help": "KL per action dimension per epoch that the learning rate aims at"})
-    log_std_init: float = field(default=-2.0, metadata={"help": "initial log std of the Gaussian policy (all policies)"})
+    log_std_init: float = field(default=-3.0, metadata={"help": "initial log std of the Gaussian policy (all policies)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda"})
     clip: float = field(default=0.2, metadata={"help": "PPO ratio and value clip"})
