@@ -104,13 +104,6 @@ def quat_to_mat(q):
                      2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
 
 
-def mat_to_quat(m):
-    quat = np.zeros(m.shape[:-2] + (4,))
-    for idx in np.ndindex(m.shape[:-2]):  # reference synthesis only, never per step
-        mujoco.mju_mat2Quat(quat[idx], m[idx].reshape(9))
-    return quat
-
-
 def rot6(m):
     """(..., 3, 3) -> (..., 6): the first two columns, a continuous rotation feature."""
     return np.concatenate([m[..., :, 0], m[..., :, 1]], -1)

@@ -51,22 +51,7 @@ def get(name: str) -> Task:
 
 
 # ---------------------------------------------------------------------------------------------
-# Small pose helpers shared by task files (numpy, batched over leading axes; quaternions wxyz)
-
-def quat_from_axis_angle(axis, angle):
-    """(..., 3) unit axes and (...) angles -> (..., 4) quaternions."""
-    axis = np.asarray(axis, dtype=float)
-    half = np.asarray(angle, dtype=float)[..., None] / 2.0
-    return np.concatenate([np.cos(half), np.sin(half) * axis], axis=-1)
-
-
-def quat_mul(a, b):
-    """Hamilton product of (..., 4) quaternions."""
-    aw, ax, ay, az = np.moveaxis(np.asarray(a, float), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b, float), -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
+# Helpers shared by task files
 
 def smoothstep(x):
     """0 -> 1 with zero slope at both ends, for easing motions in and out."""
