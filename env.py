@@ -43,7 +43,7 @@ HANDS = ("artimano",)
 SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 CACHE_DIR = os.path.join(HERE, ".cache")
-REFERENCE_VERSION = 4  # bump when the reference recipe changes: invalidates the cache
+REFERENCE_VERSION = 5  # bump when the reference recipe changes: invalidates the cache
 
 # Physics and control
 PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
@@ -455,7 +455,7 @@ def synthesise_reference(task, hand):
     tip_sites = [model.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS]
     hand_all = {model.body(n).id for n in links}
     part_all = {model.body(task.tool_name).id, model.body(task.object_name).id}
-    link_pos, link_mat, tip_pos, tip_dist, deepest = [], [], [], [], []
+    link_pos, link_mat, tip_pos, tip_dist, part_dist, deepest = [], [], [], [], [], []
     tip_geoms = [[model.body(f"{s}_{f}3").geomadr[0] for f in FINGERS] for s in SIDES]
     part_geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(p).id]
                   for p in (task.tool_name, task.object_name)]
@@ -469,12 +469,14 @@ def synthesise_reference(task, hand):
         dist = [[min(mujoco.mj_geomDistance(model, data, tg, pg, 0.1, None) for pg in part_geoms[k])
                  for tg in tip_geoms[k]] for k in range(2)]
         tip_dist.append(np.array(dist).reshape(-1))
+        part_dist.append(min(mujoco.mj_geomDistance(model, data, tg, og, 0.1, None)
+                             for tg in part_geoms[0] for og in part_geoms[1]))
     deepest = np.array(deepest)
     if deepest.max() > MAX_PENETRATION:
         raise RuntimeError(f"reference of {task.name}/{hand}: a hand link is {1000 * deepest.max():.1f} mm inside "
                            f"the tool or object at frame {int(deepest.argmax())} (limit {1000 * MAX_PENETRATION:.0f} mm)")
     ref.update(link_pos=np.array(link_pos), link_mat=np.array(link_mat), tip_pos=np.array(tip_pos),
-               tip_dist=np.array(tip_dist), max_penetration=deepest.max(),
+               tip_dist=np.array(tip_dist), part_dist=np.array(part_dist), max_penetration=deepest.max(),
                preload=np.array([preload_log[s][0] for s in SIDES]))
     return ref
 
@@ -482,7 +484,8 @@ def synthesise_reference(task, hand):
 def load_reference(task, hand):
     """The cached reference (synthesised on first use; the cache key hashes its inputs)."""
     key = hashlib.sha1()
-    for path in (os.path.join(HERE, "tasks", f"{task.name}.py"), hand_file(hand, "rh"), hand_file(hand, "lh")):
+    task_files = sorted(os.path.join(HERE, "tasks", f) for f in os.listdir(os.path.join(HERE, "tasks")) if f.endswith(".py"))
+    for path in task_files + [hand_file(hand, "rh"), hand_file(hand, "lh")]:  # task files may import each other
         with open(path, "rb") as f:
             key.update(f.read())
     key.update(str(REFERENCE_VERSION).encode())
@@ -821,12 +824,15 @@ class Env:
         lost = self.ref_touch[self.frame] & ~held
         self._no_contact = np.where(lost, self._no_contact + 1, 0)
         side = self.link_side
-        fail = ((e["part"] > FAIL_PART_POS).any(1) | (e["part_rot"] > FAIL_PART_ROT).any(1)
-                | (e["tip"] > self.fail_tip).any(1)
-                | (e["link"][:, self.proximal] > FAIL_PROXIMAL).any(1)
-                | (e["link"][:, self.other & (side >= 0)] > FAIL_OTHER).any(1)
-                | (self._no_contact >= FAIL_NO_CONTACT_STEPS).any(1))
-        return fail & (self.steps >= FAIL_GRACE)
+        self.fail_causes = {  # (B,) each; kept for reports (python env.py TASK)
+            "part_pos": (e["part"] > FAIL_PART_POS).any(1),
+            "part_rot": (e["part_rot"] > FAIL_PART_ROT).any(1),
+            "fingertip": (e["tip"] > self.fail_tip).any(1),
+            "proximal_link": (e["link"][:, self.proximal] > FAIL_PROXIMAL).any(1),
+            "other_link": (e["link"][:, self.other & (side >= 0)] > FAIL_OTHER).any(1),
+            "lost_contact": (self._no_contact >= FAIL_NO_CONTACT_STEPS).any(1),
+        }
+        return np.any(list(self.fail_causes.values()), 0) & (self.steps >= FAIL_GRACE)
 
     def _accumulate(self, e):
         self._sums += np.stack([e["part"].mean(1) * 100, np.rad2deg(e["part_rot"]).mean(1) * 1.0,
@@ -838,3 +844,50 @@ class Env:
         return {"E_t": sums[:, 0] / n, "E_r": sums[:, 1] / n, "E_j": sums[:, 2] / n, "E_ft": sums[:, 3] / n,
                 "success": success.astype(float), "length": self.steps[ids].copy(), "env_ids": ids.copy()}
 
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. A report for task authors: python env.py TASK [HAND]
+
+def replay_report(task, hand="artimano", num_envs=8):
+    """Build the reference and replay it with zero actions from frame 0; returns a dict of facts."""
+    env = Env(task, hand, num_envs=num_envs, random_start=False)
+    ref, T = env.ref, env.num_frames
+    tool, obj = env.num_links, env.num_links + 1
+    touching = np.zeros((T, num_envs), bool)  # tool-object contact per step, until the first reset
+    part_err = np.full((T, num_envs), np.nan)
+    alive = np.ones(num_envs, bool)
+    length, causes = np.full(num_envs, T - 1), {}
+    env.reset()
+    zeros = np.zeros((num_envs, env.num_actions))
+    for t in range(1, T):
+        obs, _, terminated, truncated, info = env.step(zeros)
+        contact = info.get("final_obs", obs)["contact"][:, tool, obj].numpy()
+        touching[t] = contact & alive
+        part_err[t] = np.where(alive, np.linalg.norm(env._xpos[:, env.part_body[0]] - env.ref_part_pose[t, 0, :3], axis=-1), np.nan)
+        ended = (terminated | truncated).numpy() & alive
+        for name, flags in env.fail_causes.items():
+            causes[name] = causes.get(name, 0) + int((flags & ended & terminated.numpy()).sum())
+        length[ended] = t
+        alive &= ~ended
+        if not alive.any():
+            break
+    contact_frames = np.nonzero(touching.any(1))[0]
+    return {
+        "frames": T, "max_penetration_mm": 1000 * float(ref["max_penetration"]), "preload": ref["preload"],
+        "reference_contact_s": float((ref["part_dist"] <= 0).sum() / tasks.FPS),
+        "reference_first_contact_s": float(np.argmax(ref["part_dist"] <= 0) / tasks.FPS) if (ref["part_dist"] <= 0).any() else None,
+        "replay_success": float((length == T - 1).mean()), "replay_mean_length_s": float(length.mean() / tasks.FPS),
+        "replay_first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
+        "replay_contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
+        "replay_tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), T - 1)]) * 100) for s in (1, 2)],
+        "failure_causes": {k: v for k, v in causes.items() if v}, "diverged": env.diverged_total,
+    }
+
+
+if __name__ == "__main__":
+    import sys
+    if len(sys.argv) < 2 or sys.argv[1] not in tasks.names():
+        sys.exit(f"usage: python env.py TASK [HAND]; tasks: {', '.join(tasks.names())}")
+    for key, value in replay_report(sys.argv[1], *sys.argv[2:3]).items():
+        print(f"{key:32s} {value}")

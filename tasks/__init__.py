@@ -35,6 +35,7 @@ class Task:
     object_in_palm: Tuple[float, ...]  # object pose in the left palm frame while held/steadied (7)
     motion: Callable[[np.ndarray], Dict[str, np.ndarray]]  # times (T,) -> tool_pose, object_pose (T, 7)
     close: Dict[str, Tuple[float, ...]] = field(default_factory=dict)  # optional closing targets per joint suffix
+    zero_shot_of: str = ""  # for a zero-shot variant: the task whose trained policy it evaluates
 
 
 def names():
@@ -57,3 +58,25 @@ def smoothstep(x):
     """0 -> 1 with zero slope at both ends, for easing motions in and out."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+def quat_axis_angle(axis, angle):
+    """Rotations about a fixed axis by angles (T,) -> quaternions (T, 4), w first."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    half = 0.5 * np.asarray(angle, float)[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis], -1)
+
+
+def quat_mul(a, b):
+    """Hamilton product of (..., 4) quaternions, w first: the rotation b, then a."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, float), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def rotate(q, v):
+    """Rotate vectors v (..., 3) by quaternions q (..., 4)."""
+    qv = np.concatenate([np.zeros(np.shape(v)[:-1] + (1,)), v], -1)
+    conj = np.asarray(q, float) * np.array([1.0, -1.0, -1.0, -1.0])
+    return quat_mul(quat_mul(q, qv), conj)[..., 1:]
