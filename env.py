@@ -43,7 +43,7 @@ HANDS = ("artimano",)
 SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 CACHE_DIR = os.path.join(HERE, ".cache")
-REFERENCE_VERSION = 5  # bump when the reference recipe changes: invalidates the cache
+REFERENCE_VERSION = 6  # bump when the reference recipe changes: invalidates the cache
 
 # Physics and control
 PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
@@ -62,6 +62,7 @@ STALL = 0.05  # rad: a closing joint this far behind its command is held back by
 PRELOAD_CHOICES = (0.15, 0.12, 0.09, 0.06, 0.03, 0.0)  # rad past contact, largest that fits
 MAX_PENETRATION = 0.005  # m: no hand link deeper than this into tool or object at any frame
 PRELOAD_PENETRATION = 0.004  # m: the pre-load keeps this margin under MAX_PENETRATION
+PRELOAD_CHECK_EVERY = 10  # frames between the pre-load's penetration checks
 
 # Failure thresholds at the ManipTrans scale s = 0.7 (m, rad); checked after FAIL_GRACE steps
 FAIL_GRACE = 8
@@ -72,6 +73,7 @@ FAIL_PROXIMAL = 0.07  # level-1 links
 FAIL_OTHER = 0.08  # palm and level-2 links
 FAIL_NO_CONTACT_STEPS = 3  # a hand whose reference touches its part feels no force on it this long
 FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part counts as touching
+TOOL_JOINT_SLOTS = 1  # joint features per part token: tools with up to this many joints share a policy
 MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
 UNSTABLE_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
                      int(mujoco.mjtWarning.mjWARN_BADQACC)]
@@ -82,6 +84,7 @@ REWARD_WRIST_POS, REWARD_WRIST_ROT = (0.1, 40), (0.6, 1)
 REWARD_PROXIMAL, REWARD_OTHER = (0.5, 50), (0.3, 40)
 REWARD_WRIST_VEL = (0.1, 5)
 REWARD_PART_POS, REWARD_PART_ROT, REWARD_PART_VEL = (5.0, 80), (1.0, 3), (0.1, 5)
+REWARD_TOOL_JOINT = (1.0, 5)  # articulated tools only (not in ManipTrans): mean joint angle error, rad
 CONTACT_REF_NEAR, CONTACT_REF_RAMP = 0.03, 0.01  # w_f = clamp((0.03 - d_ref) / 0.01, 0, 1)
 
 
@@ -190,16 +193,19 @@ def build_spec(task, hand, sensors=True):
     for name in (task.tool_name, task.object_name):
         body = spec.body(name)
         body.add_freejoint(name=f"{name}_free")
-        for geom in body.geoms:
+        for geom in body.find_all(mujoco.mjtObj.mjOBJ_GEOM):  # the whole part, blades of scissors too
             geom.contype, geom.conaffinity, geom.condim = 2, 3, 4
             geom.friction = [1.0, 0.01, 0.001]
     if sensors:  # two per pair: contact found (position stage) and net force (acceleration stage)
+        parts = (task.tool_name, task.object_name)
         for a, b in monitored_pairs(spec, task):
+            # A hand link is one body; a part is its whole subtree (an articulated tool's bodies).
+            kind_a = mujoco.mjtObj.mjOBJ_XBODY if a in parts else mujoco.mjtObj.mjOBJ_BODY
             for name, data, reduce in (("found", CONTACT_DATA_FOUND, CONTACT_REDUCE_MINDIST),
                                        ("force", CONTACT_DATA_FOUND_FORCE, CONTACT_REDUCE_NETFORCE)):
                 spec.add_sensor(name=f"{name}_{a}_{b}", type=mujoco.mjtSensor.mjSENS_CONTACT,
-                                objtype=mujoco.mjtObj.mjOBJ_BODY, objname=a,
-                                reftype=mujoco.mjtObj.mjOBJ_BODY, refname=b, intprm=[data, reduce, 1])
+                                objtype=kind_a, objname=a, reftype=mujoco.mjtObj.mjOBJ_XBODY, refname=b,
+                                intprm=[data, reduce, 1])
     return spec
 
 
@@ -314,18 +320,33 @@ def _part_qpos(model, name):
     return model.jnt_qposadr[model.body(name).jntadr[0]]
 
 
-def _hand_part_penetration(model, data, hand_bodies, part_bodies):
-    """Deepest penetration (m, >= 0) between any hand body and any part body in data.contact."""
-    deepest = 0.0
+def _subtree(model, root):
+    """Body ids of a part: its root body and every body below it (an articulated tool)."""
+    root = model.body(root).id
+    return {b for b in range(model.nbody) if _is_below(model, b, root)}
+
+
+def tool_joint_adr(model, task):
+    """qpos and dof addresses (J,) of the articulated tool's joints, in task.tool_joints order."""
+    ids = [model.joint(n).id for n in task.tool_joints]
+    return model.jnt_qposadr[ids].astype(np.int64), model.jnt_dofadr[ids].astype(np.int64)
+
+
+def _hand_part_penetration(model, data, hand_bodies, part_bodies, which=False):
+    """Deepest penetration (m, >= 0) between any hand body and any part body in data.contact
+    (and, with which=True, the names of the two geoms)."""
+    deepest, pair = 0.0, ("", "")
     for c in data.contact[: data.ncon] if data.ncon else []:
         b1, b2 = model.geom_bodyid[c.geom[0]], model.geom_bodyid[c.geom[1]]
-        if (b1 in hand_bodies and b2 in part_bodies) or (b2 in hand_bodies and b1 in part_bodies):
-            deepest = max(deepest, -c.dist)
-    return deepest
+        if ((b1 in hand_bodies and b2 in part_bodies) or (b2 in hand_bodies and b1 in part_bodies)) and -c.dist > deepest:
+            deepest, pair = -c.dist, (model.geom(c.geom[0]).name, model.geom(c.geom[1]).name)
+    return (deepest, pair) if which else deepest
 
 
-def close_grasp(model, side, part, part_pose_in_palm, task):
-    """Close one hand's fingers onto a part held fixed in its palm frame; returns finger angles."""
+def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), start=None):
+    """Close one hand's fingers onto a part held fixed in its palm frame (an articulated tool
+    with its joints at part_joints), from open fingers or from the finger angles `start`;
+    returns finger angles, which of them squeeze the part, and the finger joint names."""
     model = _copy_without_gravity(model)
     data = mujoco.MjData(model)
     hj = hand_joints(model, side)
@@ -338,16 +359,20 @@ def close_grasp(model, side, part, part_pose_in_palm, task):
     data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
     part_q = np.concatenate([home + part_pose_in_palm[:3], part_pose_in_palm[3:]])
     part_dof = model.body(part).dofadr[0]
+    joint_qpos, joint_dof = tool_joint_adr(model, task) if part == task.tool_name and part_joints else ([], [])
 
     def hold_step():  # one physics step with the part pinned in place
         data.qpos[part_adr: part_adr + 7] = part_q
         data.qvel[part_dof: part_dof + 6] = 0.0
+        data.qpos[joint_qpos] = part_joints
+        data.qvel[joint_dof] = 0.0
         mujoco.mj_step(model, data)
 
     # Joint k stops when its own link touches the part, or when it stalls behind its command.
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in finger_names]]
-    part_body = model.body(part).id
-    ctrl = np.zeros(len(finger_names))
+    part_bodies = _subtree(model, part)
+    ctrl = np.zeros(len(finger_names)) if start is None else np.array(start, float)
+    data.qpos[hj.qpos[hj.finger]] = ctrl
     moving = np.ones(len(finger_names), bool)
     touched = np.zeros(len(finger_names), bool)
     for _ in range(int(3 * tasks.FPS)):
@@ -356,7 +381,7 @@ def close_grasp(model, side, part, part_pose_in_palm, task):
         for _ in range(SUBSTEPS):
             hold_step()
         contact_bodies = {int(model.geom_bodyid[g]) for c in data.contact[: data.ncon] for g in c.geom
-                          if part_body in (model.geom_bodyid[c.geom[0]], model.geom_bodyid[c.geom[1]])}
+                          if {int(model.geom_bodyid[c.geom[0]]), int(model.geom_bodyid[c.geom[1]])} & part_bodies}
         q = data.qpos[hj.qpos[hj.finger]]
         hit = np.array([int(b) in contact_bodies for b in joint_body])  # the joint's own link touches
         stalled = np.abs(ctrl - q) > STALL  # a link further out touches and holds the joint back
@@ -368,11 +393,17 @@ def close_grasp(model, side, part, part_pose_in_palm, task):
     for _ in range(RELAX_FRAMES * SUBSTEPS):
         data.ctrl[hj.ctrl[hj.finger]] = data.qpos[hj.qpos[hj.finger]]
         hold_step()
-    # Back off, distal joints first, until each link rests on the surface (soft contacts under
-    # load sink in by millimetres; the reference should start from the surface itself).
-    q = data.qpos[hj.qpos[hj.finger]].copy()
     data.qvel[:] = 0.0
-    part_bodies = {part_body}
+    q = _back_off(model, data, hj, data.qpos[hj.qpos[hj.finger]].copy(), part_bodies)
+    flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
+    return q, touched & flexion, finger_names
+
+
+def _back_off(model, data, hj, q, part_bodies):
+    """Open the finger joints q, distal first, until each link rests on the part's surface (soft
+    contacts under load sink in by millimetres; the reference should start from the surface)."""
+    joint_body = model.jnt_bodyid[[model.joint(hj.names[k]).id for k in hj.finger]]
+    q = q.copy()
     for k in sorted(range(len(q)), key=lambda k: -_depth(model, joint_body[k])):
         moved = {b for b in range(model.nbody) if _is_below(model, b, int(joint_body[k]))}
         while q[k] > hj.lower[hj.finger][k] + BACK_OFF_STEP:
@@ -381,8 +412,30 @@ def close_grasp(model, side, part, part_pose_in_palm, task):
             if _hand_part_penetration(model, data, moved, part_bodies) <= SURFACE_TOLERANCE:
                 break
             q[k] -= BACK_OFF_STEP
-    flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
-    return q, touched & flexion, finger_names
+    return q
+
+
+def _back_off_frames(model, task, in_palm, tool_joint, q):
+    """Interpolated grips (T, F) on an articulated tool, each backed off onto the surface at its
+    frame's joint angles (grips closed at neighbouring angles can overlap the part in between)."""
+    data = mujoco.MjData(model)
+    hj = hand_joints(model, "rh")
+    adr, (joint_qpos, _) = _part_qpos(model, task.tool_name), tool_joint_adr(model, task)
+    data.qpos[adr: adr + 7] = np.concatenate([np.array(HAND_HOME["rh"]) + in_palm[:3], in_palm[3:]])
+    other = _part_qpos(model, task.object_name)
+    data.qpos[other: other + 3] = (5.0, 5.0, 5.0)
+    part_bodies, hand_bodies = _subtree(model, task.tool_name), _subtree(model, "rh_palm")
+    out, done = q.copy(), {}
+    for t in range(len(q)):
+        key = tuple(np.round(tool_joint[t], 5))
+        if key not in done:  # frames at the same angles share the result (holds, repeats)
+            data.qpos[joint_qpos] = tool_joint[t]
+            data.qpos[hj.qpos[hj.finger]] = q[t]
+            mujoco.mj_forward(model, data)
+            deep = _hand_part_penetration(model, data, hand_bodies, part_bodies) > SURFACE_TOLERANCE
+            done[key] = _back_off(model, data, hj, q[t], part_bodies) if deep else q[t]
+        out[t] = done[key]
+    return out
 
 
 def _is_below(model, body, ancestor):
@@ -406,15 +459,21 @@ def _copy_without_gravity(model):
     return weightless
 
 
-def _hand_state_qpos(model, hjs, ref, frame):
+def _hand_state_qpos(model, hjs, task, ref, frame):
     """qpos of a full scene placed at reference frame `frame`."""
     qpos = model.qpos0.copy()
-    for hj, side in zip(hjs, SIDES):
+    for hj in hjs:
         qpos[hj.qpos] = ref["ctrl"][frame][hj.ctrl]
-    for name, key in ((ref["tool_name"], "tool_pose"), (ref["object_name"], "object_pose")):
+    for name, key in ((task.tool_name, "tool_pose"), (task.object_name, "object_pose")):
         adr = _part_qpos(model, name)
         qpos[adr: adr + 7] = ref[key][frame]
+    qpos[tool_joint_adr(model, task)[0]] = ref["tool_joint"][frame]
     return qpos
+
+
+def _wrist_ctrl(side, pos, mat):
+    """Wrist actuator targets (T, 6) for palm world positions (T, 3) and rotations (T, 3, 3)."""
+    return np.concatenate([pos - np.array(HAND_HOME[side]), np.unwrap(euler_xyz(mat), axis=0)], 1)
 
 
 def synthesise_reference(task, hand):
@@ -422,50 +481,76 @@ def synthesise_reference(task, hand):
     model = build_spec(task, hand, sensors=False).compile()
     hjs = [hand_joints(model, s) for s in SIDES]
     times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
+    T = len(times)
     motion = task.motion(times)
-    ref = {"tool_pose": motion["tool_pose"], "object_pose": motion["object_pose"],
+    tool_joint = np.asarray(motion.get("tool_joint", np.zeros((T, 0))), float).reshape(T, len(task.tool_joints))
+    ref = {"tool_pose": motion["tool_pose"], "object_pose": motion["object_pose"], "tool_joint": tool_joint,
            "tool_name": task.tool_name, "object_name": task.object_name}
-    ctrl = np.zeros((len(times), model.nu))
+    ctrl = np.zeros((T, model.nu))
     data = mujoco.MjData(model)
     links = hand_link_names(model)
     part_of_side = {"rh": (task.tool_name, task.tool_in_palm, "tool_pose"),
                     "lh": (task.object_name, task.object_in_palm, "object_pose")}
-    preload_log = {}
+    preload = []
     for hj, side in zip(hjs, SIDES):
         part, in_palm, key = part_of_side[side]
-        q_contact, squeezable, finger_names = close_grasp(model, side, part, np.array(in_palm, float), task)
-        wrist_pos, wrist_mat = pose_inv_mul(ref[key], in_palm)
-        euler = np.unwrap(euler_xyz(wrist_mat), axis=0)
-        ctrl[:, hj.ctrl[hj.wrist[:3]]] = wrist_pos - np.array(HAND_HOME[side])
-        ctrl[:, hj.ctrl[hj.wrist[3:]]] = euler
+        in_palm = np.array(in_palm, float)
+        ctrl[:, hj.ctrl[hj.wrist]] = _wrist_ctrl(side, *pose_inv_mul(ref[key], in_palm))
+        # The grasp: closed once, or for an articulated tool at each of task.grasp_at (angles of its
+        # first joint) in turn, each closing from the grip before it, then interpolated over the
+        # reference's angle of that joint.
+        if side == "rh" and task.grasp_at:
+            closed = []
+            for a in task.grasp_at:
+                start = closed[-1][0] if closed else None
+                closed.append(close_grasp(model, side, part, in_palm, task, np.r_[a, tool_joint[0, 1:]], start))
+            keys = np.array(task.grasp_at)
+            order = np.argsort(keys)
+            q_keys = np.array([c[0] for c in closed])[order]  # (K, F)
+            q_contact = np.stack([np.interp(tool_joint[:, 0], keys[order], q_keys[:, j])
+                                  for j in range(q_keys.shape[1])], 1)  # (T, F)
+            squeezable = np.any([c[1] for c in closed], 0)
+            q_contact = _back_off_frames(model, task, in_palm, tool_joint, q_contact)
+        else:
+            q, squeezable, _ = close_grasp(model, side, part, in_palm, task)
+            q_contact = np.tile(q, (T, 1))
         # Pre-load: the largest squeeze past contact whose kinematic penetration stays in bounds.
         hand_bodies = {model.body(n).id for n in links if n.startswith(side)}
-        part_bodies = {model.body(part).id}
+        part_bodies = _subtree(model, part)
         for squeeze in PRELOAD_CHOICES:
-            q = np.clip(q_contact + squeeze * squeezable, hj.lower[hj.finger], hj.upper[hj.finger])
-            ctrl[:, hj.ctrl[hj.finger]] = q
-            data.qpos[:] = _hand_state_qpos(model, hjs, {**ref, "ctrl": ctrl}, 0)
-            mujoco.mj_forward(model, data)
-            if _hand_part_penetration(model, data, hand_bodies, part_bodies) <= PRELOAD_PENETRATION:
+            ctrl[:, hj.ctrl[hj.finger]] = np.clip(q_contact + squeeze * squeezable, hj.lower[hj.finger], hj.upper[hj.finger])
+            deepest = 0.0
+            for frame in range(0, T, PRELOAD_CHECK_EVERY):
+                data.qpos[:] = _hand_state_qpos(model, hjs, task, {**ref, "ctrl": ctrl}, frame)
+                mujoco.mj_forward(model, data)
+                deepest = max(deepest, _hand_part_penetration(model, data, hand_bodies, part_bodies))
+            if deepest <= PRELOAD_PENETRATION:
                 break
-        preload_log[side] = (squeeze, int(squeezable.sum()))
+        preload.append(squeeze)
     ref["ctrl"] = ctrl
-    # Forward kinematics of every frame: link and fingertip positions, palms, penetration check.
+    ref["preload"] = np.array(preload)
+    return _reference_kinematics(model, task, ref, f"{task.name}/{hand}")
+
+
+def _reference_kinematics(model, task, ref, label):
+    """Forward kinematics of every frame: link and fingertip poses, distances, penetration check."""
+    hjs = [hand_joints(model, s) for s in SIDES]
+    data = mujoco.MjData(model)
+    links = hand_link_names(model)
     node_ids = [model.body(n).id for n in links]
     tip_sites = [model.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS]
     hand_all = {model.body(n).id for n in links}
-    part_all = {model.body(task.tool_name).id, model.body(task.object_name).id}
-    link_pos, link_mat, tip_pos, tip_dist, part_dist, deepest = [], [], [], [], [], []
+    tool_bodies, object_bodies = _subtree(model, task.tool_name), _subtree(model, task.object_name)
     tip_geoms = [[model.body(f"{s}_{f}3").geomadr[0] for f in FINGERS] for s in SIDES]
-    part_geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(p).id]
-                  for p in (task.tool_name, task.object_name)]
-    for frame in range(len(times)):
-        data.qpos[:] = _hand_state_qpos(model, hjs, ref, frame)
+    part_geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] in bodies] for bodies in (tool_bodies, object_bodies)]
+    link_pos, link_mat, tip_pos, tip_dist, part_dist, deepest = [], [], [], [], [], []
+    for frame in range(len(ref["ctrl"])):
+        data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, frame)
         mujoco.mj_forward(model, data)
         link_pos.append(data.xpos[node_ids].copy())
         link_mat.append(data.xmat[node_ids].reshape(-1, 3, 3).copy())
         tip_pos.append(data.site_xpos[tip_sites].copy())
-        deepest.append(_hand_part_penetration(model, data, hand_all, part_all))
+        deepest.append(_hand_part_penetration(model, data, hand_all, tool_bodies | object_bodies))
         dist = [[min(mujoco.mj_geomDistance(model, data, tg, pg, 0.1, None) for pg in part_geoms[k])
                  for tg in tip_geoms[k]] for k in range(2)]
         tip_dist.append(np.array(dist).reshape(-1))
@@ -473,11 +558,14 @@ def synthesise_reference(task, hand):
                              for tg in part_geoms[0] for og in part_geoms[1]))
     deepest = np.array(deepest)
     if deepest.max() > MAX_PENETRATION:
-        raise RuntimeError(f"reference of {task.name}/{hand}: a hand link is {1000 * deepest.max():.1f} mm inside "
-                           f"the tool or object at frame {int(deepest.argmax())} (limit {1000 * MAX_PENETRATION:.0f} mm)")
+        worst = int(deepest.argmax())
+        data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, worst)
+        mujoco.mj_forward(model, data)
+        pair = _hand_part_penetration(model, data, hand_all, tool_bodies | object_bodies, which=True)[1]
+        raise RuntimeError(f"reference of {label}: {pair[0]} and {pair[1]} overlap by {1000 * deepest.max():.1f} mm "
+                           f"at frame {worst} (limit {1000 * MAX_PENETRATION:.0f} mm)")
     ref.update(link_pos=np.array(link_pos), link_mat=np.array(link_mat), tip_pos=np.array(tip_pos),
-               tip_dist=np.array(tip_dist), part_dist=np.array(part_dist), max_penetration=deepest.max(),
-               preload=np.array([preload_log[s][0] for s in SIDES]))
+               tip_dist=np.array(tip_dist), part_dist=np.array(part_dist), max_penetration=deepest.max())
     return ref
 
 
@@ -519,10 +607,11 @@ def state_layout(num_joints):
 
 
 def part_layout():
-    """Tool and object tokens: pose in each wrist frame, velocity, reference pose delta (world)."""
+    """Tool and object tokens: pose in each wrist frame, velocity, reference pose delta (world),
+    and an articulated tool's joint angles and their reference deltas (zeros otherwise)."""
     return _layout(("pos_in_right_wrist", 3), ("rot_in_right_wrist", 6), ("pos_in_left_wrist", 3),
                    ("rot_in_left_wrist", 6), ("lin_vel", 3), ("ang_vel", 3), ("ref_pos_delta", 3),
-                   ("ref_rot_delta", 3))
+                   ("ref_rot_delta", 3), ("joint_pos", TOOL_JOINT_SLOTS), ("ref_joint_delta", TOOL_JOINT_SLOTS))
 
 
 class Env:
@@ -573,6 +662,9 @@ class Env:
         self.part_body = np.array([m.body(task.tool_name).id, m.body(task.object_name).id])
         self.part_qpos = np.array([_part_qpos(m, n) for n in (task.tool_name, task.object_name)])
         self.part_dof = np.array([m.body(n).dofadr[0] for n in (task.tool_name, task.object_name)])
+        self.tool_joint_qpos, self.tool_joint_dof = tool_joint_adr(m, task)  # (J,) each
+        if len(task.tool_joints) > TOOL_JOINT_SLOTS:
+            raise ValueError(f"{task.name}: {len(task.tool_joints)} tool joints, at most {TOOL_JOINT_SLOTS} supported")
         self.tip_site = np.array([m.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS])  # (10,)
         self.tip_node = np.array([names.index(f"{s}_{f}3") for s in SIDES for f in FINGERS])
         level = g["node_level"][: self.num_links]
@@ -682,6 +774,7 @@ class Env:
             qpos[:, hj.qpos] = self.ref["ctrl"][start][:, hj.ctrl]
         for k in range(2):  # tool and object
             qpos[:, self.part_qpos[k]: self.part_qpos[k] + 7] = self.ref_part_pose[start, k]
+        qpos[:, self.tool_joint_qpos] = self.ref["tool_joint"][start]
         self._qpos[ids] = qpos
         self._qvel[ids] = 0.0
         self._ctrl[ids] = self.ref["ctrl"][start]
@@ -762,6 +855,10 @@ class Env:
         parts[..., s["ang_vel"]] = qvel[:, self.part_dof[:, None] + 3 + np.arange(3)]
         parts[..., s["ref_pos_delta"]] = self.ref_part_pose[nxt, :, :3] - part_pos
         parts[..., s["ref_rot_delta"]] = rotvec(self.ref_part_mat[nxt] @ np.swapaxes(part_mat, -1, -2))
+        J = len(self.tool_joint_qpos)  # tool token only; the object is rigid
+        parts[:, 0, s["joint_pos"].start: s["joint_pos"].start + J] = qpos[:, self.tool_joint_qpos]
+        parts[:, 0, s["ref_joint_delta"].start: s["ref_joint_delta"].start + J] = \
+            self.ref["tool_joint"][nxt] - qpos[:, self.tool_joint_qpos]
         # Assemble tokens in graph token order: rh state, rh links, lh state, lh links, tool, object.
         tokens = np.zeros((B, len(self.graph["token_type"]), self.token_dim), np.float32)
         flat, t = [], 0
@@ -795,6 +892,7 @@ class Env:
         part_rot_err = rot_angle(mat[:, L:], self.ref_part_mat[f])
         wrist_vel_err = np.linalg.norm(self._vel[:, self.palm_node] - self.ref_wrist_vel[f], axis=-1)
         part_vel_err = np.linalg.norm(self._vel[:, L:] - self.ref_part_vel[f], axis=-1)
+        tool_joint_err = np.abs(self._qpos[:, self.tool_joint_qpos] - self.ref["tool_joint"][f])  # (B, J)
         side = self.link_side
         prox = [np.mean(link_err[:, self.proximal & (side == k)], 1) for k in range(2)]
         other = [np.mean(link_err[:, self.other & (side == k)], 1) for k in range(2)]
@@ -813,6 +911,7 @@ class Env:
             "part_rot": exp(REWARD_PART_ROT, part_rot_err).sum(1),
             "part_vel": exp(REWARD_PART_VEL, part_vel_err).sum(1),
             "contact": np.exp(-1.0 / (contact_sum + 1e-5)).sum(1),
+            "tool_joint": exp(REWARD_TOOL_JOINT, tool_joint_err.mean(1)) if tool_joint_err.size else np.zeros(B),
         }
         errors = {"link": link_err, "tip": tip_err, "part": part_err, "part_rot": part_rot_err, "tip_force": tip_force}
         reward = np.nan_to_num(sum(terms.values()), nan=0.0)

@@ -33,9 +33,11 @@ class Task:
     duration: float  # seconds of reference motion
     tool_in_palm: Tuple[float, ...]  # tool pose in the right palm frame while held (7)
     object_in_palm: Tuple[float, ...]  # object pose in the left palm frame while held/steadied (7)
-    motion: Callable[[np.ndarray], Dict[str, np.ndarray]]  # times (T,) -> tool_pose, object_pose (T, 7)
+    motion: Callable[[np.ndarray], Dict[str, np.ndarray]]  # times (T,) -> tool_pose, object_pose (T, 7) [, tool_joint (T, J)]
     close: Dict[str, Tuple[float, ...]] = field(default_factory=dict)  # optional closing targets per joint suffix
     zero_shot_of: str = ""  # for a zero-shot variant: the task whose trained policy it evaluates
+    tool_joints: Tuple[str, ...] = ()  # hinges inside an articulated tool (unactuated); motion adds tool_joint (T, J)
+    grasp_at: Tuple[float, ...] = ()  # first tool joint's angles at which the right grasp is closed (interpolated)
 
 
 def names():
