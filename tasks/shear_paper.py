@@ -118,7 +118,7 @@ def make_task(name, description, handle_half, blade_half, scissors_mass, sheet_h
         object_xml=sheet_xml("paper", sheet_half, sheet_mass),
         tool_name="scissors", object_name="paper", duration=duration,
         tool_in_palm=tool_in_palm, object_in_palm=object_in_palm, motion=motion,
-        close=THUMB_OPEN, tool_joints=("scissors_hinge",), grasp_at=tuple(np.linspace(OPEN, closed, GRASP_KEYS)), zero_shot_of=zero_shot_of,
+        close={"rh_thumb_cmc_abd": 0.0}, tool_joints=("scissors_hinge",), grasp_at=tuple(np.linspace(OPEN, closed, GRASP_KEYS)), zero_shot_of=zero_shot_of,
     )
 
 
