@@ -590,6 +590,136 @@ def load_reference(task, hand):
 
 
 # ---------------------------------------------------------------------------------------------
+# 3b. References from files: a documented .npz schema, for demonstrations brought from elsewhere
+
+# key -> (shape, meaning); T frames, F finger joints of the hand, J tool joints; {side} is rh / lh.
+REFERENCE_FILE_SCHEMA = {
+    "fps": ((), "frame rate of the file (Hz); resampled to 60 Hz on loading"),
+    "task": ((), "the task in tasks/ whose tool and object (geometry, names) the file is for"),
+    "tool": ((), "tool body name, as in that task"),
+    "object": ((), "object body name, as in that task"),
+    "hand": ((), "hand model of the joint angles, e.g. artimano"),
+    "{side}_wrist_pos": (("T", 3), "palm (wrist) origin in the world frame (m)"),
+    "{side}_wrist_quat": (("T", 4), "palm orientation in the world frame, quaternion w x y z"),
+    "{side}_finger_names": (("F",), "finger joint names of the columns of {side}_finger_qpos"),
+    "{side}_finger_qpos": (("T", "F"), "finger joint angles (rad), the PD targets of the replay"),
+    "tool_pose": (("T", 7), "tool root pose: position (m) and quaternion w x y z"),
+    "object_pose": (("T", 7), "object root pose, as tool_pose"),
+    "tool_joint": (("T", "J"), "joint angles of an articulated tool (rad); J = 0 for a rigid tool"),
+}
+
+
+def _shape_text(shape):
+    return "(" + ", ".join(map(str, shape)) + ("," if len(shape) == 1 else "") + ")"
+
+
+def _schema_keys():
+    return [k.format(side=s) for k in REFERENCE_FILE_SCHEMA for s in (SIDES if "{side}" in k else ("",))]
+
+
+def _mat_to_quat(mats):
+    """(T, 3, 3) -> (T, 4) w x y z."""
+    out = np.zeros((len(mats), 4))
+    for t, m in enumerate(mats):
+        mujoco.mju_mat2Quat(out[t], m.reshape(-1))
+    return out
+
+
+def save_reference_file(path, task, hand, ref):
+    """Write a reference (as load_reference returns it) in the .npz schema above."""
+    model = build_spec(task, hand, sensors=False).compile()
+    palms = [hand_link_names(model).index(f"{s}_palm") for s in SIDES]
+    out = {"fps": np.array(tasks.FPS), "task": np.array(task.name), "tool": np.array(task.tool_name),
+           "object": np.array(task.object_name), "hand": np.array(hand), "tool_pose": ref["tool_pose"],
+           "object_pose": ref["object_pose"], "tool_joint": ref["tool_joint"]}
+    for side, palm in zip(SIDES, palms):
+        hj = hand_joints(model, side)
+        out[f"{side}_wrist_pos"] = ref["link_pos"][:, palm]
+        out[f"{side}_wrist_quat"] = _mat_to_quat(ref["link_mat"][:, palm])
+        out[f"{side}_finger_names"] = np.array([hj.names[k] for k in hj.finger])
+        out[f"{side}_finger_qpos"] = ref["ctrl"][:, hj.ctrl[hj.finger]]
+    np.savez(path, **out)
+
+
+def _resample(x, fps, quat=False):
+    """(T, D) frames at fps -> frames at 60 Hz, linearly; quaternion rows are sign-aligned with
+    their neighbours (q and -q are one rotation) and normalised."""
+    x = np.asarray(x, float).reshape(len(x), -1)
+    if quat:
+        x = x.copy()
+        for t in range(1, len(x)):
+            if np.dot(x[t], x[t - 1]) < 0:
+                x[t] = -x[t]
+    if fps != tasks.FPS:
+        src = np.arange(len(x)) / fps
+        dst = np.arange(int(np.floor(src[-1] * tasks.FPS + 1e-9)) + 1) / tasks.FPS
+        x = np.stack([np.interp(dst, src, x[:, j]) for j in range(x.shape[1])], 1) if x.shape[1] else np.zeros((len(dst), 0))
+    return x / np.linalg.norm(x, axis=1, keepdims=True) if quat else x
+
+
+def _resample_pose(pose, fps):
+    return np.concatenate([_resample(pose[:, :3], fps), _resample(pose[:, 3:], fps, quat=True)], 1)
+
+
+def reference_from_file(path, hand):
+    """(task, reference) from an .npz in the schema above; one clear ValueError per problem."""
+    try:
+        f = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read reference file {path}: {e}") from None
+    with f:
+        data = {k: f[k] for k in f.files}
+    missing = [k for k in _schema_keys() if k not in data]
+    if missing:
+        shape, meaning = REFERENCE_FILE_SCHEMA[missing[0].replace("rh_", "{side}_").replace("lh_", "{side}_")]
+        raise ValueError(f"{path}: missing key '{missing[0]}' ({meaning}; expected shape {_shape_text(shape)})")
+    text = {k: str(data[k]) for k in ("task", "tool", "object", "hand")}
+    task = tasks.get(text["task"])
+    for key, want in (("tool", task.tool_name), ("object", task.object_name), ("hand", hand)):
+        if text[key] != want:
+            raise ValueError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} needs '{want}'")
+    if data["tool_pose"].ndim != 2 or data["tool_pose"].shape[1] != 7 or len(data["tool_pose"]) < 2:
+        raise ValueError(f"{path}: key 'tool_pose' has shape {data['tool_pose'].shape}; expected (T, 7) with T >= 2 frames")
+    T = len(data["tool_pose"])  # the number of frames, which every other key must match
+    sizes = {"T": T, "J": len(task.tool_joints)}
+    for key in _schema_keys():
+        shape, _ = REFERENCE_FILE_SCHEMA[key.replace("rh_", "{side}_").replace("lh_", "{side}_")]
+        want = tuple(sizes.get(d, d) for d in shape)
+        if key.endswith("finger_names") or key.endswith("finger_qpos"):  # F is the file's own
+            want = tuple(len(data[key.replace("qpos", "names")]) if d == "F" else w for d, w in zip(shape, want))
+        value = data[key]
+        if value.shape != want or (value.dtype.kind not in "fiu" and key not in text and not key.endswith("names")):
+            raise ValueError(f"{path}: key '{key}' has shape {value.shape} and dtype {value.dtype}; expected "
+                             f"{'names' if key.endswith('names') else 'numbers'} of shape {want} = {_shape_text(shape)} "
+                             f"(T = {T} frames from tool_pose)")
+        if value.dtype.kind in "fiu" and not np.isfinite(value).all():
+            raise ValueError(f"{path}: key '{key}' contains NaN or infinite values")
+    fps = float(data["fps"])
+    if not fps > 0:
+        raise ValueError(f"{path}: fps must be positive, got {fps}")
+    model = build_spec(task, hand, sensors=False).compile()
+    tool_pose, object_pose = _resample_pose(data["tool_pose"], fps), _resample_pose(data["object_pose"], fps)
+    ref = {"tool_pose": tool_pose, "object_pose": object_pose, "tool_joint": _resample(data["tool_joint"], fps),
+           "tool_name": task.tool_name, "object_name": task.object_name, "preload": np.zeros(2)}
+    ctrl = np.zeros((len(tool_pose), model.nu))
+    for side in SIDES:
+        hj = hand_joints(model, side)
+        wrist_mat = quat_to_mat(_resample(data[f"{side}_wrist_quat"], fps, quat=True))
+        ctrl[:, hj.ctrl[hj.wrist]] = _wrist_ctrl(side, _resample(data[f"{side}_wrist_pos"], fps), wrist_mat)
+        names = [str(n) for n in data[f"{side}_finger_names"]]
+        q = _resample(data[f"{side}_finger_qpos"], fps)
+        for k in hj.finger:
+            if hj.names[k] not in names:
+                raise ValueError(f"{path}: {side}_finger_names lacks joint '{hj.names[k]}' of hand {hand}")
+            ctrl[:, hj.ctrl[k]] = q[:, names.index(hj.names[k])]
+    ref["ctrl"] = ctrl
+    try:
+        return task, _reference_kinematics(model, task, ref, path)
+    except RuntimeError as e:
+        raise ValueError(str(e)) from None
+
+
+# ---------------------------------------------------------------------------------------------
 # 4. The batched environment
 
 def link_layout():
@@ -621,11 +751,14 @@ class Env:
                  random_start=True, nthread=None):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
-        self.task = tasks.get(task) if isinstance(task, str) else task
+        if isinstance(task, str) and task.endswith(".npz"):  # a reference from a file, on that file's task
+            self.task, self.ref = reference_from_file(task, hand)
+        else:
+            self.task = tasks.get(task) if isinstance(task, str) else task
+            self.ref = load_reference(self.task, hand)
         self.hand, self.num_envs, self.device = hand, num_envs, torch.device(device)
         self.random_start = random_start  # start episodes at random reference frames (else frame 0)
         self.rng = np.random.default_rng(seed)
-        self.ref = load_reference(self.task, hand)
         spec = build_spec(self.task, hand)
         self.model = spec.compile()
         self.graph = derive_graph(self.model, self.task)
@@ -985,8 +1118,18 @@ def replay_report(task, hand="artimano", num_envs=8):
 
 
 if __name__ == "__main__":
-    import sys
-    if len(sys.argv) < 2 or sys.argv[1] not in tasks.names():
-        sys.exit(f"usage: python env.py TASK [HAND]; tasks: {', '.join(tasks.names())}")
-    for key, value in replay_report(sys.argv[1], *sys.argv[2:3]).items():
-        print(f"{key:32s} {value}")
+    import argparse
+    parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
+    parser.add_argument("task", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
+    parser.add_argument("--hand", default="artimano", help=f"hand model ({', '.join(HANDS)})")
+    parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
+    cli = parser.parse_args()
+    try:
+        for key, value in replay_report(cli.task, cli.hand).items():
+            print(f"{key:32s} {value}")
+        if cli.save:
+            task = tasks.get(cli.task)
+            save_reference_file(cli.save, task, cli.hand, load_reference(task, cli.hand))
+            print(f"reference written to {cli.save}")
+    except ValueError as e:
+        parser.exit(2, f"error: {e}\n")

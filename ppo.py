@@ -4,6 +4,9 @@
     python ppo.py --eval runs/spread_bread_physgraph/checkpoint.pt
     python ppo.py --resume runs/spread_bread_physgraph          # continue an interrupted run
     python ppo.py --play runs/spread_bread_physgraph/checkpoint.pt
+    python ppo.py --list-tasks                                  # tasks, tools, objects, zero-shot pairs
+    python ppo.py --eval runs/cut_bread_physgraph/checkpoint.pt --task cut_apple   # zero-shot
+    python ppo.py --task my_reference.npz                       # train on a reference file (README)
 
 One loop, top to bottom: collect a rollout of `horizon` steps from every env, fold the value of
 the true final observation into the reward of truncated episodes, compute GAE, run clipped PPO
@@ -34,7 +37,7 @@ POLICIES = ("physgraph", "nobias", "mlp")
 
 @dataclass
 class Args:
-    task: str = field(default="spread_bread", metadata={"help": "task name (see tasks/)"})
+    task: str = field(default="spread_bread", metadata={"help": "task name (see --list-tasks) or a reference .npz (see README)"})
     hand: str = field(default="artimano", metadata={"help": "hand model (see hands/)"})
     policy: str = field(default="physgraph", metadata={"help": "physgraph | nobias | mlp"})
     preset: str = field(default="cpu", metadata={"help": "PhysGraph size preset: cpu | paper"})
@@ -65,14 +68,18 @@ class Args:
     eval_episodes: int = field(default=64, metadata={"help": "episodes per row of the evaluation table"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
     physics_threads: int = field(default=2, metadata={"help": "MuJoCo batch threads"})
+    list_tasks: bool = field(default=False, metadata={"help": "print the tasks (tool, object, duration, zero-shot pairs) and exit"})
 
 
 def parse_args(argv=None):
     """Args from the command line; `explicit` holds the names of the flags the user gave."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(Args):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=None,
-                            help=f"{f.metadata['help']} (default: {f.default!r})")
+        flag, text = f"--{f.name.replace('_', '-')}", f"{f.metadata['help']} (default: {f.default!r})"
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action="store_const", const=True, default=None, help=text)
+        else:
+            parser.add_argument(flag, type=type(f.default), default=None, help=text)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}
     return Args(**given), set(given)
 
@@ -154,16 +161,29 @@ def load_checkpoint(path):
         raise UsageError(f"cannot read checkpoint {path}: {exc}") from None
 
 
-def check_compatible(ckpt, args, env, path):
+def node_structure(meta):
+    """What a policy's weights depend on: hand links, node count, token and action sizes (the
+    tool's and object's names may differ, as between a task and its zero-shot variant)."""
+    return {"hand links": meta["node_names"][:-2], "node count": len(meta["node_names"]),
+            "token sizes": meta["token_dim"], "action size": meta["num_actions"], "flat size": meta["flat_dim"]}
+
+
+def check_compatible(ckpt, args, env, path, other_task_ok=False):
+    """A checkpoint fits this run: same hand, policy and preset, and the same node structure.
+    Another task is allowed (zero-shot evaluation) only with other_task_ok."""
     meta, want = ckpt["meta"], run_meta(args, env)
-    for key in ("task", "hand", "policy", "preset"):
+    for key in ("hand", "policy", "preset") + (() if other_task_ok else ("task",)):
         if key == "preset" and meta["policy"] == "mlp":
             continue
         if meta[key] != want[key]:
             raise UsageError(f"checkpoint {path} is for {key} '{meta[key]}', not '{want[key]}'")
-    for key in ("node_names", "token_dim", "num_actions", "flat_dim"):
-        if meta[key] != want[key]:
-            raise UsageError(f"checkpoint {path} was trained on another graph or observation layout ({key} differs)")
+    have, need = node_structure(meta), node_structure(want)
+    for key in have:
+        if have[key] != need[key]:
+            raise UsageError(f"checkpoint {path} (task {meta['task']}) has another node structure than task "
+                             f"{want['task']}: {key} differ ({have[key]} vs {need[key]})")
+    if meta["task"] != want["task"]:
+        print(f"zero-shot: a policy trained on {meta['task']}, evaluated on {want['task']}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,7 +206,7 @@ class ReplayPolicy(nn.Module):
 def evaluate(policy, args, episodes, random_start, seed=1234, sample=False):
     """Mean metrics over `episodes` episodes (one per env, its first episode). Actions are the
     policy's means, or with `sample` drawn from it as in training."""
-    env = envlib.Env(args.task, args.hand, num_envs=episodes, seed=seed, random_start=random_start)
+    env = open_env(args.task, args.hand, num_envs=episodes, seed=seed, random_start=random_start)
     obs, finished = env.reset(), {}
     device = torch.device(args.device)
     generator = torch.Generator(device).manual_seed(seed)
@@ -228,13 +248,13 @@ def evaluation_table(policy, args, label):
 
 def train(args):
     torch.manual_seed(args.seed)
-    run_dir = args.out or os.path.join("runs", f"{args.task}_{args.policy}")
+    run_dir = args.out or os.path.join("runs", f"{task_label(args.task)}_{args.policy}")
     resume = None
     if args.resume:
         run_dir = args.resume
         resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
     os.makedirs(run_dir, exist_ok=True)
-    env = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=args.seed, nthread=args.physics_threads)
+    env = open_env(args.task, args.hand, num_envs=args.envs, seed=args.seed, nthread=args.physics_threads)
     device = torch.device(args.device)
     policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
     value_norm = ValueNorm().to(device)
@@ -394,8 +414,8 @@ def load_for_eval(path, args, explicit=()):
     saved = Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
                     "eval_episodes": args.eval_episodes})
     validate(saved)
-    env = envlib.Env(saved.task, saved.hand, num_envs=1)
-    check_compatible(ckpt, saved, env, path)
+    env = open_env(saved.task, saved.hand, num_envs=1)
+    check_compatible(ckpt, saved, env, path, other_task_ok="task" in explicit)
     policy = make_policy(saved.policy, env, saved.preset)
     policy.load_state_dict(ckpt["policy"])
     return policy.to(torch.device(args.device)).eval(), saved, env
@@ -406,7 +426,7 @@ def play(path, args, explicit=()):
         raise UsageError("--play needs a display (no DISPLAY is set); use --eval for numbers instead")
     import mujoco.viewer
     policy, saved, _ = load_for_eval(path, args, explicit)
-    env = envlib.Env(saved.task, saved.hand, num_envs=1, random_start=False)
+    env = open_env(saved.task, saved.hand, num_envs=1, random_start=False)
     obs = env.reset()
     shown = env.data(0)  # the viewer's copy of env 0
     with mujoco.viewer.launch_passive(env.model, shown) as viewer:
@@ -420,10 +440,38 @@ def play(path, args, explicit=()):
             time.sleep(1 / tasks.FPS)
 
 
+def open_env(task, hand, **kwargs):
+    """envlib.Env, with a bad reference file reported as a usage error."""
+    try:
+        return envlib.Env(task, hand, **kwargs)
+    except ValueError as exc:
+        if task.endswith(".npz"):
+            raise UsageError(str(exc)) from None
+        raise
+
+
+def task_label(task):
+    """A task name, or a reference file's name without folder and extension."""
+    return os.path.splitext(os.path.basename(task))[0] if task.endswith(".npz") else task
+
+
+def list_tasks():
+    """The task table: tool, object, duration, and which task a zero-shot variant is evaluated from."""
+    lines = [f"{'task':18s} {'tool':10s} {'object':12s} {'duration':>8s}  {'zero-shot of':14s} description"]
+    for name in tasks.names():
+        t = tasks.get(name)
+        lines.append(f"{name:18s} {t.tool_name:10s} {t.object_name:12s} {t.duration:7.1f}s  {t.zero_shot_of or '-':14s} "
+                     f"{t.description}")
+    return "\n".join(lines)
+
+
 def validate(args):
     """One line for each kind of bad input (UsageError -> exit code 2)."""
-    if args.task not in tasks.names():
-        raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())}")
+    if args.task.endswith(".npz"):
+        if not os.path.isfile(args.task):
+            raise UsageError(f"reference file not found: {args.task}")
+    elif args.task not in tasks.names():
+        raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
     if args.hand not in envlib.HANDS:
         raise UsageError(f"unknown hand '{args.hand}'; valid hands: {', '.join(envlib.HANDS)}")
     if args.policy not in POLICIES:
@@ -442,6 +490,9 @@ def main(argv=None):
     args, explicit = parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
+        if args.list_tasks:
+            print(list_tasks())
+            return 0
         validate(args)
         if args.eval:
             policy, saved, _ = load_for_eval(args.eval, args, explicit)
