@@ -181,7 +181,7 @@ def check_compatible(ckpt, args, env, path, other_task_ok=False):
     for key in have:
         if have[key] != need[key]:
             raise UsageError(f"checkpoint {path} (task {meta['task']}) has another node structure than task "
-                             f"{want['task']}: {key} differ ({have[key]} vs {need[key]})")
+                             f"{want['task']}: {key} differ")
     if meta["task"] != want["task"]:
         print(f"zero-shot: a policy trained on {meta['task']}, evaluated on {want['task']}")
 

@@ -431,30 +431,60 @@ def test_graph_is_derived_from_the_mjcf_body_tree(replay_env):
     assert g["token_type_names"][g["token_type"][0]] == "rh_state" and g["token_type_names"][g["token_type"][-1]] == "object"
 
 
-def test_reference_never_puts_a_hand_link_5mm_inside_tool_or_object():
-    task = tasks.get("spread_bread")
+@pytest.mark.parametrize("name", tasks.names())
+def test_every_task_builds_and_no_hand_link_is_5mm_inside_tool_or_object(name):
+    """The reference's own check raises past 5 mm; this re-checks from scratch on every 5th frame,
+    and checks that the grasps and the tool-object contact are real."""
+    task = tasks.get(name)
+    assert 4.0 <= task.duration <= 8.0
     ref = envlib.load_reference(task, "artimano")
     model = envlib.build_spec(task, "artimano", sensors=False).compile()
     data = mujoco.MjData(model)
     hjs = [envlib.hand_joints(model, s) for s in envlib.SIDES]
     hands = {model.body(n).id for n in envlib.hand_link_names(model)}
-    parts = {model.body("spoon").id, model.body("bread").id}
+    tool, obj = envlib._subtree(model, task.tool_name), envlib._subtree(model, task.object_name)
     deepest = 0.0
     for frame in range(0, len(ref["ctrl"]), 5):
-        data.qpos[:] = envlib._hand_state_qpos(model, hjs, ref, frame)
+        data.qpos[:] = envlib._hand_state_qpos(model, hjs, task, ref, frame)
         mujoco.mj_forward(model, data)
-        deepest = max(deepest, envlib._hand_part_penetration(model, data, hands, parts))
+        deepest = max(deepest, envlib._hand_part_penetration(model, data, hands, tool | obj))
     assert deepest <= envlib.MAX_PENETRATION
-    # The grasp is real: the right hand touches the spoon, the left the bread, and spoon meets bread.
-    touching = {(model.body(model.geom_bodyid[c.geom[0]]).name, model.body(model.geom_bodyid[c.geom[1]]).name)
-                for c in data.contact[: data.ncon]}
-    assert any("spoon" in p and any(n.startswith("rh_") for n in p) for p in touching)
-    assert any("bread" in p and any(n.startswith("lh_") for n in p) for p in touching)
+    # At frame 0 the right hand touches the tool and the left hand the object.
+    data.qpos[:] = envlib._hand_state_qpos(model, hjs, task, ref, 0)
+    mujoco.mj_forward(model, data)
+    pairs = [{int(model.geom_bodyid[g]) for g in c.geom} for c in data.contact[: data.ncon]]
+    side_bodies = [{model.body(n).id for n in envlib.hand_link_names(model) if n.startswith(s)} for s in envlib.SIDES]
+    assert any(p & side_bodies[0] and p & tool for p in pairs)
+    assert any(p & side_bodies[1] and p & obj for p in pairs)
+    assert ref["part_dist"].min() <= 0.0  # the reference brings tool and object into contact
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_zero_action_replay_holds_the_tool_and_touches_the_object_within_a_second(name):
+    e = envlib.Env(name, "artimano", num_envs=2, random_start=False)
+    e.reset()
+    touched = False
+    for _ in range(60):
+        obs, _, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+        assert info["diverged"] == 0 and not terminated.any() and not truncated.any()
+        touched |= bool(obs["contact"][:, e.num_links, e.num_links + 1].any())
+        _, _, err = e._reward_and_errors()
+        assert err["part"].max() < envlib.FAIL_PART_POS  # tool and object stay with the reference
+    assert touched  # the tool made the task's contact with the object (knife on bread, ...)
+    assert (e._force @ e.own_part_sensor.T > 0).all()  # both hands still hold their parts
+
+
+def _node_of_body(e):
+    """Body id -> graph node: hand links are one body each, a part is its whole subtree."""
+    node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    for k, part in enumerate((e.task.tool_name, e.task.object_name)):
+        node_of_body.update({b: e.num_links + k for b in envlib._subtree(e.model, part)})
+    return node_of_body
 
 
 def _contact_pairs_from_mujoco(e, data):
     names = e.graph["node_names"]
-    node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    node_of_body = _node_of_body(e)
     pairs = set()
     for c in data.contact[: data.ncon]:
         a, b = node_of_body.get(int(e.model.geom_bodyid[c.geom[0]])), node_of_body.get(int(e.model.geom_bodyid[c.geom[1]]))
@@ -484,9 +514,33 @@ def test_contact_matrix_matches_mujoco_contact_list(replay_env):
     assert checked > 0  # the replay does make contacts (grasp, bread under the left palm, spoon on bread)
 
 
+def test_articulated_tool_contacts_count_for_the_tool_and_its_hinge_is_observed():
+    """shear_paper: contacts of the scissors' jaw (a child body) are tool contacts, as MuJoCo's
+    contact list says; the hinge angle and its reference delta are in the tool token."""
+    e = envlib.Env("shear_paper", "artimano", num_envs=2, random_start=False)
+    obs = e.reset()
+    jaw = e.model.body("scissors_jaw").id
+    jaw_contacts = 0
+    for step in range(40):
+        obs, *_ = e.step(torch.zeros(e.num_envs, e.num_actions))
+        if step % 10 == 9:
+            for i in range(e.num_envs):
+                data = e.data(i)
+                assert {frozenset(p) for p in torch.nonzero(obs["contact"][i]).tolist()} == _contact_pairs_from_mujoco(e, data)
+                jaw_contacts += sum(jaw in {int(e.model.geom_bodyid[g]) for g in c.geom} for c in data.contact[: data.ncon])
+    assert jaw_contacts > 0
+    s = e.part_slices
+    tool_token = obs["tokens"][:, -2]
+    hinge = e._qpos[:, e.tool_joint_qpos[0]]
+    np.testing.assert_allclose(tool_token[:, s["joint_pos"]].numpy()[:, 0], hinge, atol=1e-6)
+    np.testing.assert_allclose(tool_token[:, s["ref_joint_delta"]].numpy()[:, 0],
+                               e.ref["tool_joint"][e.frame + 1, 0] - hinge, atol=1e-5)
+    assert (obs["tokens"][:, -1, s["joint_pos"]] == 0).all()  # the object is rigid
+
+
 def _net_forces(e, data):
     """Net contact force (world) per monitored pair from MuJoCo's contact list and mj_contactForce."""
-    node_of_body = {int(b): i for i, b in enumerate(e.node_body)}
+    node_of_body = _node_of_body(e)
     sensor_pairs = {(int(x), int(y)) for x, y in zip(e.pair_a, e.pair_b)}
     net = {}
     for j, c in enumerate(data.contact[: data.ncon]):
@@ -669,7 +723,8 @@ def test_eval_prints_the_table(tiny_run, capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--task", "juggle"], "unknown task 'juggle'; valid tasks: spread_bread"),
+    (["--task", "juggle"], "unknown task 'juggle'; valid tasks: brush_whiteboard,"),
+    (["--task", "/nonexistent/ref.npz"], "reference file not found: /nonexistent/ref.npz"),
     (["--hand", "robotiq"], "unknown hand 'robotiq'; valid hands: artimano"),
     (["--policy", "lstm"], "unknown policy 'lstm'; valid policies: physgraph, nobias, mlp"),
     (["--envs", "0"], "--envs must be a positive number"),
@@ -700,7 +755,7 @@ def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, cap
     other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
     torch.save(other_graph, tmp_path / "graph.pt")
     assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
-    assert "trained on another graph" in capsys.readouterr().err
+    assert "has another node structure than task spread_bread: hand links differ" in capsys.readouterr().err
     run = tmp_path / "other_task"
     run.mkdir()
     torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
@@ -722,3 +777,113 @@ def test_short_training_run_improves_and_beats_the_replay(tmp_path):
     trained = ppo.evaluate(policy, saved, episodes=1, random_start=False)
     replay = ppo.evaluate(ppo.ReplayPolicy(policy.log_std), saved, episodes=1, random_start=False)
     assert replay["success"] == 0.0 and trained["success"] == 1.0
+
+
+# ==============================================================================================
+# References from files, the task listing, zero-shot evaluation
+# ==============================================================================================
+
+@pytest.fixture(scope="module")
+def reference_file(tmp_path_factory):
+    task = tasks.get("spread_bread")
+    path = str(tmp_path_factory.mktemp("ref") / "spread_bread.npz")
+    envlib.save_reference_file(path, task, "artimano", envlib.load_reference(task, "artimano"))
+    return path
+
+
+@pytest.mark.parametrize("name", ["spread_bread", "shear_paper"])
+def test_reference_file_round_trip(name, tmp_path):
+    task = tasks.get(name)
+    ref = envlib.load_reference(task, "artimano")
+    path = str(tmp_path / f"{name}.npz")
+    envlib.save_reference_file(path, task, "artimano", ref)
+    loaded_task, loaded = envlib.reference_from_file(path, "artimano")
+    assert loaded_task.name == name and loaded["tool_joint"].shape == (len(ref["ctrl"]), len(task.tool_joints))
+    for key in ("ctrl", "tool_pose", "object_pose", "tool_joint", "link_pos", "link_mat", "tip_pos", "tip_dist"):
+        np.testing.assert_allclose(loaded[key], ref[key], atol=1e-9, err_msg=key)
+
+
+def test_reference_file_at_30_hz_is_resampled_to_60(reference_file, tmp_path):
+    data = dict(np.load(reference_file))
+    frames = len(data["tool_pose"])
+    half = {k: (v[::2] if v.dtype.kind == "f" and v.ndim and len(v) == frames else v) for k, v in data.items()}
+    half["fps"] = np.array(30.0)
+    np.savez(tmp_path / "half.npz", **half)
+    _, ref = envlib.reference_from_file(str(tmp_path / "half.npz"), "artimano")
+    _, full = envlib.reference_from_file(reference_file, "artimano")
+    assert len(ref["ctrl"]) == frames  # 301 frames at 60 Hz from 151 at 30 Hz
+    np.testing.assert_allclose(ref["ctrl"][::2], full["ctrl"][::2], atol=1e-9)  # the kept frames
+    assert np.abs(ref["ctrl"] - full["ctrl"]).max() < 1e-3  # the others, interpolated
+
+
+def _edited(path, tmp_path, **changes):
+    data = dict(np.load(path))
+    for key, value in changes.items():
+        if value is None:
+            del data[key]
+        else:
+            data[key] = value
+    np.savez(tmp_path / "edited.npz", **data)
+    return str(tmp_path / "edited.npz")
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"rh_wrist_quat": None}, "missing key 'rh_wrist_quat' (palm orientation in the world frame, quaternion w x y z; expected shape (T, 4))"),
+    ({"object_pose": np.zeros((5, 7))}, "key 'object_pose' has shape (5, 7) and dtype float64; expected numbers of shape (301, 7) = (T, 7)"),
+    ({"lh_finger_qpos": np.zeros((301, 3))}, "key 'lh_finger_qpos' has shape (301, 3) and dtype float64; expected numbers of shape (301, 22) = (T, F)"),
+    ({"tool_pose": np.zeros((301, 6))}, "key 'tool_pose' has shape (301, 6); expected (T, 7)"),
+    ({"tool": np.array("knife")}, "tool is 'knife', but task spread_bread with hand artimano needs 'spoon'"),
+    ({"rh_wrist_pos": np.full((301, 3), np.nan)}, "key 'rh_wrist_pos' contains NaN or infinite values"),
+    ({"task": np.array("juggle")}, "unknown task 'juggle'"),
+])
+def test_malformed_reference_file_gives_one_line_naming_the_key(reference_file, tmp_path, capsys, changes, message):
+    path = _edited(reference_file, tmp_path, **changes)
+    assert ppo.main(["--task", path, "--minutes", "0.01"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capsys):
+    out = str(tmp_path / "from_file")
+    assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--out", out]) == 0
+    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+    assert ckpt["meta"]["task"] == reference_file and ckpt["meta"]["node_names"][-2:] == ["spoon", "bread"]
+    assert "| zero-action replay | frame 0 |" in capsys.readouterr().out
+
+
+def test_task_listing_names_tools_objects_and_zero_shot_pairs(capsys):
+    assert ppo.main(["--list-tasks"]) == 0
+    out = capsys.readouterr().out
+    for name in ("cut_bread", "scoop_bowl", "pour_mug", "brush_whiteboard", "shear_paper", "spread_bread",
+                 "cut_apple", "shear_card", "pour_cup"):
+        task = tasks.get(name)
+        row = next(line for line in out.splitlines() if line.startswith(name + " "))
+        assert task.tool_name in row and task.object_name in row and f"{task.duration:.1f}s" in row
+    pairs = {n: tasks.get(n).zero_shot_of for n in tasks.names() if tasks.get(n).zero_shot_of}
+    assert pairs == {"cut_apple": "cut_bread", "shear_card": "shear_paper", "pour_cup": "pour_mug"}
+
+
+@pytest.mark.parametrize("variant", ["cut_apple", "shear_card", "pour_cup"])
+def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
+    base = tasks.get(variant).zero_shot_of
+    metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
+    assert ppo.node_structure(metas[0]) == ppo.node_structure(metas[1])
+    geometry = [(tasks.get(n).tool_xml, tasks.get(n).object_xml) for n in (base, variant)]
+    assert geometry[0][0] != geometry[1][0] and geometry[0][1] != geometry[1][1]  # other tool and object
+
+
+def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    assert ppo.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "zero-shot: a policy trained on spread_bread, evaluated on scoop_bowl" in out
+    assert "| zero-action replay | frame 0 |" in out
+    # Without --task, the checkpoint's own task is used; with another hand's graph it is refused.
+    args, explicit = ppo.parse_args(["--eval", path])
+    ckpt = torch.load(path, weights_only=False)
+    env = envlib.Env("scoop_bowl", "artimano", num_envs=1)
+    with pytest.raises(ppo.UsageError, match="is for task 'spread_bread', not 'scoop_bowl'"):
+        ppo.check_compatible(ckpt, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path)
+    fewer_links = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][1:]})
+    with pytest.raises(ppo.UsageError, match="has another node structure than task scoop_bowl: hand links differ"):
+        ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
