@@ -1,0 +1,123 @@
+"""cut_bread (OakInk2 083f7@0): the right hand saws with a kitchen knife on top of a bread loaf
+that the left hand steadies from above on the table.
+
+Motion (5 s): the knife hovers 2 cm above the crust with its blade across the loaf, 3 cm from the
+loaf's far end, lowers its edge onto the crust (contact from about 0.6 s), makes two sawing
+strokes back and forth along the blade while pressing 1.5 mm into the crust (rigid bodies:
+nothing is actually cut), then lifts off. Speeds stay under 2.5 mm per frame.
+
+The motion recipe is `sawing_motion`, parametrised by the knife and the cut geometry, so that the
+zero-shot variant cut_apple reuses it with a fruit knife and an apple.
+"""
+import numpy as np
+
+from tasks import Task, smoothstep
+
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+# ---------------------------------------------------------------------------------------------
+# The sawing recipe, shared with cut_apple
+
+DURATION = 5.0
+HOVER = 0.02  # edge height above the surface before and after the strokes (m)
+PRESS_DEPTH = 0.0015  # edge pressed this far into the surface during the strokes (m)
+LOWER_START, LOWER_END = 0.1, 0.7  # s: the edge reaches the surface at about 0.6 s
+STROKE_START, STROKE_CYCLES, STROKE_HZ = 0.7, 2, 0.6  # whole cycles, so the strokes end centred
+STROKE_AMPLITUDE = 0.03  # m along the blade: peak speed 2 pi f A = 1.9 mm per frame
+STROKE_EASE = 0.5  # s over which the stroke amplitude grows in and dies out
+STROKE_END = STROKE_START + STROKE_CYCLES / STROKE_HZ
+LIFT_START, LIFT_END = STROKE_END + 0.05, STROKE_END + 0.65
+
+
+def sawing_motion(edge_depth, blade_y_at_cut, cut, object_pose, press_depth=PRESS_DEPTH):
+    """The sawing motion for a knife whose blade lies in its own y-z plane along +y.
+
+    edge_depth: how far the blade edge lies below the knife origin (m); blade_y_at_cut: the
+    knife-frame y of the blade point above the cut point in the middle of a stroke; cut: world
+    (x, y, z) of the highest surface point under the edge (the knife origin stays at this x);
+    object_pose: the object's resting pose (7). Returns motion(t) -> tool and object poses.
+    """
+    cut_x, cut_y, surface_z = cut
+
+    def motion(t):
+        """Times (T,) in seconds -> tool and object world poses (T, 7)."""
+        lower = smoothstep((t - LOWER_START) / (LOWER_END - LOWER_START))
+        lift = smoothstep((t - LIFT_START) / (LIFT_END - LIFT_START))
+        # Strokes grow in and die out, so the knife starts and stops them at rest.
+        envelope = smoothstep((t - STROKE_START) / STROKE_EASE) * smoothstep((STROKE_END - t) / STROKE_EASE)
+        stroke = STROKE_AMPLITUDE * envelope * np.sin(2 * np.pi * STROKE_HZ * np.clip(t - STROKE_START, 0.0, None))
+        edge_z = surface_z - press_depth + (HOVER + press_depth) * (1.0 - lower + lift)
+        tool = np.zeros((len(t), 7))
+        tool[:, 0] = cut_x
+        tool[:, 1] = cut_y - blade_y_at_cut + stroke
+        tool[:, 2] = edge_z + edge_depth
+        tool[:, 3] = 1.0
+        obj = np.tile(np.asarray(object_pose, float), (len(t), 1))
+        return {"tool_pose": tool, "object_pose": obj}
+
+    return motion
+
+
+# ---------------------------------------------------------------------------------------------
+# Kitchen knife, in its own frame: a flat box handle along y (gripped around the origin) and a
+# thin blade in the y-z plane running on along +y, its edge KNIFE_EDGE_DEPTH below the handle
+# axis. The edge's friction on the crust acts 3 cm below the handle, and the crust pushes up on
+# the blade up to 20 cm beyond the grip: both turn the knife in the hand, so the replay holds the
+# knife but lets it tilt, and a policy has to learn to grip and steer against it.
+KNIFE_HANDLE_HALF = (0.01, 0.05, 0.012)  # 2 cm thick, 10 cm long, 2.4 cm tall
+KNIFE_BLADE_Y = (0.048, 0.255)  # blade from the handle's end (overlapping it by 2 mm) to its tip
+KNIFE_BLADE_HALF_X = 0.001  # 2 mm thick
+KNIFE_SPINE, KNIFE_EDGE_DEPTH = 0.006, 0.030  # spine above, edge below the handle axis (m)
+
+
+def knife_xml(name, handle_half, blade_y, blade_half_x, spine, edge_depth, handle_mass, blade_mass):
+    """MJCF of a knife (handle and blade boxes) with its origin at the handle centre."""
+    blade_centre = (0.0, 0.5 * (blade_y[0] + blade_y[1]), 0.5 * (spine - edge_depth))
+    blade_half = (blade_half_x, 0.5 * (blade_y[1] - blade_y[0]), 0.5 * (spine + edge_depth))
+    return f"""
+<mujoco><worldbody><body name="{name}">
+  <geom name="{name}_handle" type="box" size="{' '.join(map(str, handle_half))}" mass="{handle_mass}"/>
+  <geom name="{name}_blade" type="box" pos="{' '.join(map(str, blade_centre))}"
+        size="{' '.join(map(str, blade_half))}" mass="{blade_mass}"/>
+</body></worldbody></mujoco>"""
+
+
+# 80 g in all, light for a kitchen knife so that the weak fingers can hold it level.
+TOOL_XML = knife_xml("knife", KNIFE_HANDLE_HALF, KNIFE_BLADE_Y, KNIFE_BLADE_HALF_X, KNIFE_SPINE,
+                     KNIFE_EDGE_DEPTH, handle_mass=0.04, blade_mass=0.04)
+
+
+def handle_in_palm(handle_half):
+    """The handle lies across the right palm, touching it under the knuckles, so that the closed
+    fingers squeeze it against the palm (0.2 mm clear of the palm surface at z = -0.012)."""
+    return (0.075, 0.0, -(0.012 + handle_half[2]) - 0.0002) + IDENTITY
+
+
+# The loaf rests on the table, long side along x; the knife cuts a 3 cm slice off its +x end,
+# the blade across the loaf (along y) so that the strokes run across it.
+LOAF_HALF = (0.12, 0.06, 0.045)
+LOAF_CENTRE = (0.0, 0.04, LOAF_HALF[2])  # resting on the table
+LOAF_TOP = 2 * LOAF_HALF[2]
+SLICE = 0.03
+CUT = (LOAF_CENTRE[0] + LOAF_HALF[0] - SLICE, LOAF_CENTRE[1], LOAF_TOP)
+# The blade's middle (knife y 0.15) is over the loaf's middle: over a whole stroke the blade
+# spans the loaf's width, and the right hand stays 5 cm clear of the loaf's near side.
+KNIFE_Y_AT_CUT = 0.15
+OBJECT_XML = f"""
+<mujoco><worldbody><body name="bread">
+  <geom name="bread_loaf" type="box" size="{' '.join(map(str, LOAF_HALF))}" mass="0.25"/>
+</body></worldbody></mujoco>"""
+
+TOOL_IN_PALM = handle_in_palm(KNIFE_HANDLE_HALF)
+# The left palm rests flat on the loaf's -x half, centred across it (0.5 mm of contact so that it
+# presses); the loaf centre is 12 cm ahead of the wrist, so the fingertips (18 cm ahead of the
+# wrist) end 3 cm short of the blade.
+OBJECT_IN_PALM = (0.12, 0.0, -(0.012 - 0.0005) - LOAF_HALF[2]) + IDENTITY
+
+TASK = Task(
+    name="cut_bread",
+    description="kitchen knife in the right hand saws on a bread loaf steadied by the left hand",
+    tool_xml=TOOL_XML, object_xml=OBJECT_XML, tool_name="knife", object_name="bread",
+    duration=DURATION, tool_in_palm=TOOL_IN_PALM, object_in_palm=OBJECT_IN_PALM,
+    motion=sawing_motion(KNIFE_EDGE_DEPTH, KNIFE_Y_AT_CUT, CUT, LOAF_CENTRE + IDENTITY),
+)
