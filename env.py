@@ -290,6 +290,18 @@ class HandJoints:
     finger: np.ndarray  # (F,) positions within this hand's joints of the finger joints
     lower: np.ndarray  # (J,) joint range
     upper: np.ndarray
+    follower_qpos: np.ndarray  # (C,) qpos addresses of coupled, unactuated joints (Shadow, Inspire)
+    leader_qpos: np.ndarray  # (C,) qpos addresses of the joints they follow
+    leader_dof: np.ndarray  # (C,) and their dof addresses
+    follower_dof: np.ndarray  # (C,)
+    coupling: np.ndarray  # (C, 2): follower = coupling[:, 0] + coupling[:, 1] * leader
+    fingers: list  # finger names of this hand, in FINGERS order (a four-finger hand has no pinky)
+    tip_body: list  # per finger, its most distal link's body name
+
+    def couple(self, qpos):
+        """Set the coupled joints of qpos (..., nq) from their leaders, in place; returns qpos."""
+        qpos[..., self.follower_qpos] = self.coupling[:, 0] + self.coupling[:, 1] * qpos[..., self.leader_qpos]
+        return qpos
 
 
 def hand_joints(model, side):
@@ -297,9 +309,19 @@ def hand_joints(model, side):
     joints = [int(model.actuator_trnid[i, 0]) for i in acts]
     names = [model.joint(j).name for j in joints]
     wrist = np.array([names.index(f"{side}_wrist_{a}") for a in ("x", "y", "z", "rx", "ry", "rz")])
+    # Couplings are joint equality constraints of the MJCF: joint1 = c0 + c1 * joint2.
+    pairs = [(int(model.eq_obj1id[e]), int(model.eq_obj2id[e]), model.eq_data[e, :2].copy()) for e in range(model.neq)
+             if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT and model.joint(int(model.eq_obj1id[e])).name.startswith(side + "_")]
+    follower, leader = [p[0] for p in pairs], [p[1] for p in pairs]
+    bodies = [model.body(b).name for b in range(model.nbody)]
+    fingers = [f for f in FINGERS if f"{side}_{f}1" in bodies]
+    tip_body = [max(n for n in bodies if re.fullmatch(f"{side}_{f}\\d", n)) for f in fingers]
     return HandJoints(names, model.jnt_qposadr[joints].copy(), model.jnt_dofadr[joints].copy(), np.array(acts),
                       wrist, np.array([k for k in range(len(names)) if k not in wrist]),
-                      model.jnt_range[joints, 0].copy(), model.jnt_range[joints, 1].copy())
+                      model.jnt_range[joints, 0].copy(), model.jnt_range[joints, 1].copy(),
+                      model.jnt_qposadr[follower].astype(np.int64), model.jnt_qposadr[leader].astype(np.int64),
+                      model.jnt_dofadr[leader].astype(np.int64), model.jnt_dofadr[follower].astype(np.int64),
+                      np.array([p[2] for p in pairs]).reshape(-1, 2), fingers, tip_body)
 
 
 FLEXION_SUFFIXES = ("_mcp", "_pip", "_dip", "_ip", "_cmc_flex")
@@ -373,6 +395,7 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     part_bodies = _subtree(model, part)
     ctrl = np.zeros(len(finger_names)) if start is None else np.array(start, float)
     data.qpos[hj.qpos[hj.finger]] = ctrl
+    hj.couple(data.qpos)
     moving = np.ones(len(finger_names), bool)
     touched = np.zeros(len(finger_names), bool)
     for _ in range(int(3 * tasks.FPS)):
@@ -408,6 +431,7 @@ def _back_off(model, data, hj, q, part_bodies):
         moved = {b for b in range(model.nbody) if _is_below(model, b, int(joint_body[k]))}
         while q[k] > hj.lower[hj.finger][k] + BACK_OFF_STEP:
             data.qpos[hj.qpos[hj.finger]] = q
+            hj.couple(data.qpos)
             mujoco.mj_forward(model, data)
             if _hand_part_penetration(model, data, moved, part_bodies) <= SURFACE_TOLERANCE:
                 break
@@ -431,6 +455,7 @@ def _back_off_frames(model, task, in_palm, tool_joint, q):
         if key not in done:  # frames at the same angles share the result (holds, repeats)
             data.qpos[joint_qpos] = tool_joint[t]
             data.qpos[hj.qpos[hj.finger]] = q[t]
+            hj.couple(data.qpos)
             mujoco.mj_forward(model, data)
             deep = _hand_part_penetration(model, data, hand_bodies, part_bodies) > SURFACE_TOLERANCE
             done[key] = _back_off(model, data, hj, q[t], part_bodies) if deep else q[t]
@@ -464,6 +489,7 @@ def _hand_state_qpos(model, hjs, task, ref, frame):
     qpos = model.qpos0.copy()
     for hj in hjs:
         qpos[hj.qpos] = ref["ctrl"][frame][hj.ctrl]
+        hj.couple(qpos)
     for name, key in ((task.tool_name, "tool_pose"), (task.object_name, "object_pose")):
         adr = _part_qpos(model, name)
         qpos[adr: adr + 7] = ref[key][frame]
@@ -538,10 +564,10 @@ def _reference_kinematics(model, task, ref, label):
     data = mujoco.MjData(model)
     links = hand_link_names(model)
     node_ids = [model.body(n).id for n in links]
-    tip_sites = [model.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS]
+    tip_sites = [model.site(f"{s}_{f}_tip").id for s, hj in zip(SIDES, hjs) for f in hj.fingers]
     hand_all = {model.body(n).id for n in links}
     tool_bodies, object_bodies = _subtree(model, task.tool_name), _subtree(model, task.object_name)
-    tip_geoms = [[model.body(f"{s}_{f}3").geomadr[0] for f in FINGERS] for s in SIDES]
+    tip_geoms = [[model.body(b).geomadr[0] for b in hj.tip_body] for hj in hjs]
     part_geoms = [[g for g in range(model.ngeom) if model.geom_bodyid[g] in bodies] for bodies in (tool_bodies, object_bodies)]
     link_pos, link_mat, tip_pos, tip_dist, part_dist, deepest = [], [], [], [], [], []
     for frame in range(len(ref["ctrl"])):
@@ -798,8 +824,10 @@ class Env:
         self.tool_joint_qpos, self.tool_joint_dof = tool_joint_adr(m, task)  # (J,) each
         if len(task.tool_joints) > TOOL_JOINT_SLOTS:
             raise ValueError(f"{task.name}: {len(task.tool_joints)} tool joints, at most {TOOL_JOINT_SLOTS} supported")
-        self.tip_site = np.array([m.site(f"{s}_{f}_tip").id for s in SIDES for f in FINGERS])  # (10,)
-        self.tip_node = np.array([names.index(f"{s}_{f}3") for s in SIDES for f in FINGERS])
+        self.fingers = self.hjs[0].fingers  # this hand's fingers (both sides have the same)
+        nf = self.num_fingers = len(self.fingers)
+        self.tip_site = np.array([m.site(f"{s}_{f}_tip").id for s in SIDES for f in self.fingers])  # (2F,)
+        self.tip_node = np.array([names.index(b) for hj in self.hjs for b in hj.tip_body])  # (2F,)
         level = g["node_level"][: self.num_links]
         self.proximal = level == 1
         self.other = (level == 0) | (level == 2)
@@ -814,7 +842,7 @@ class Env:
         hand_pairs = self.pair_a < self.num_links
         self.sensor_link[np.nonzero(hand_pairs)[0], self.pair_a[hand_pairs]] = 1.0
         # Each fingertip's sensor with its own hand's part (right: tool, left: object).
-        part_node = np.where(np.arange(10) < 5, self.num_links, self.num_links + 1)
+        part_node = np.where(np.arange(2 * nf) < nf, self.num_links, self.num_links + 1)
         self.tip_sensor = np.array([np.nonzero((self.pair_a == n) & (self.pair_b == p))[0][0]
                                     for n, p in zip(self.tip_node, part_node)])
         self.action_scale = np.zeros(m.nu)
@@ -836,13 +864,14 @@ class Env:
         self.ref_part_pose = np.stack([ref["tool_pose"], ref["object_pose"]], 1)  # (T, 2, 7)
         self.ref_part_mat = quat_to_mat(self.ref_part_pose[..., 3:])  # (T, 2, 3, 3)
         self.ref_part_vel = np.gradient(self.ref_part_pose[..., :3], 1 / tasks.FPS, axis=0)
-        self.ref_tip_weight = np.clip((CONTACT_REF_NEAR - ref["tip_dist"]) / CONTACT_REF_RAMP, 0, 1)  # (T, 10)
-        touch = ref["tip_dist"] < FAIL_REF_TOUCH  # (T, 10)
-        self.ref_touch = np.stack([touch[:, :5].any(1), touch[:, 5:].any(1)], 1)  # (T, 2) per hand
+        self.ref_tip_weight = np.clip((CONTACT_REF_NEAR - ref["tip_dist"]) / CONTACT_REF_RAMP, 0, 1)  # (T, 2F)
+        touch = (ref["tip_dist"] < FAIL_REF_TOUCH).reshape(-1, 2, self.num_fingers)  # (T, 2, F)
+        self.ref_touch = touch.any(2)  # (T, 2) per hand
         link_side_of_pair = np.where(self.pair_a < self.num_links, self.link_side[np.minimum(self.pair_a, self.num_links - 1)], -1)
         self.own_part_sensor = np.stack([(link_side_of_pair == k) & (self.pair_b == self.num_links + k)
                                          for k in range(2)]).astype(float)  # (2, K): hand k with its own part
-        self.fail_tip = np.array([FAIL_TIP[f] for _ in SIDES for f in FINGERS])
+        self.fail_tip = np.array([FAIL_TIP[f] for _ in SIDES for f in self.fingers])
+        self.reward_tip = np.array([REWARD_TIP[f] for _ in SIDES for f in self.fingers])  # (2F, 2) weight, sharpness
 
     # -- public API ------------------------------------------------------------------------------
     def reset(self):
@@ -905,6 +934,7 @@ class Env:
         qpos = np.tile(self.model.qpos0, (n, 1))
         for hj in self.hjs:
             qpos[:, hj.qpos] = self.ref["ctrl"][start][:, hj.ctrl]
+            hj.couple(qpos)
         for k in range(2):  # tool and object
             qpos[:, self.part_qpos[k]: self.part_qpos[k] + 7] = self.ref_part_pose[start, k]
         qpos[:, self.tool_joint_qpos] = self.ref["tool_joint"][start]
@@ -1018,7 +1048,7 @@ class Env:
         pos = self._xpos[:, self.node_body]
         mat = self._xmat[:, self.node_body].reshape(B, -1, 3, 3)
         link_err = np.linalg.norm(pos[:, :L] - self.ref["link_pos"][f], axis=-1)  # (B, L)
-        tip_err = np.linalg.norm(self._site_xpos[:, self.tip_site] - self.ref["tip_pos"][f], axis=-1)  # (B, 10)
+        tip_err = np.linalg.norm(self._site_xpos[:, self.tip_site] - self.ref["tip_pos"][f], axis=-1)  # (B, 2F)
         wrist_err = link_err[:, self.palm_node]  # (B, 2)
         wrist_rot_err = rot_angle(mat[:, self.palm_node], self.ref["link_mat"][f][:, self.palm_node])
         part_err = np.linalg.norm(pos[:, L:] - self.ref_part_pose[f, :, :3], axis=-1)  # (B, 2)
@@ -1029,15 +1059,15 @@ class Env:
         side = self.link_side
         prox = [np.mean(link_err[:, self.proximal & (side == k)], 1) for k in range(2)]
         other = [np.mean(link_err[:, self.other & (side == k)], 1) for k in range(2)]
-        tip_force = self._force[:, self.tip_sensor]  # (B, 10)
+        tip_force = self._force[:, self.tip_sensor]  # (B, 2F)
         weighted = tip_force * self.ref_tip_weight[f]
-        contact_sum = np.stack([weighted[:, :5].sum(1), weighted[:, 5:].sum(1)], 1)  # (B, 2)
+        contact_sum = weighted.reshape(B, 2, -1).sum(2)  # (B, 2) per hand
         exp = lambda wk, e: wk[0] * np.exp(-wk[1] * e)  # noqa: E731
         terms = {
             "wrist_pos": exp(REWARD_WRIST_POS, wrist_err).sum(1),
             "wrist_rot": exp(REWARD_WRIST_ROT, wrist_rot_err).sum(1),
             "wrist_vel": exp(REWARD_WRIST_VEL, wrist_vel_err).sum(1),
-            "fingertips": sum(exp(REWARD_TIP[fi], tip_err[:, k * 5 + j]) for k in range(2) for j, fi in enumerate(FINGERS)),
+            "fingertips": (self.reward_tip[:, 0] * np.exp(-self.reward_tip[:, 1] * tip_err)).sum(1),
             "proximal": exp(REWARD_PROXIMAL, prox[0]) + exp(REWARD_PROXIMAL, prox[1]),
             "other_links": exp(REWARD_OTHER, other[0]) + exp(REWARD_OTHER, other[1]),
             "part_pos": exp(REWARD_PART_POS, part_err).sum(1),
