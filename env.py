@@ -39,11 +39,11 @@ import torch
 import tasks
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-HANDS = ("artimano",)
+HANDS = ("artimano", "shadow", "allegro", "inspire")
 SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 CACHE_DIR = os.path.join(HERE, ".cache")
-REFERENCE_VERSION = 6  # bump when the reference recipe changes: invalidates the cache
+REFERENCE_VERSION = 11  # bump when the reference recipe changes: invalidates the cache
 
 # Physics and control
 PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
@@ -357,23 +357,37 @@ def tool_joint_adr(model, task):
 def _hand_part_penetration(model, data, hand_bodies, part_bodies, which=False):
     """Deepest penetration (m, >= 0) between any hand body and any part body in data.contact
     (and, with which=True, the names of the two geoms)."""
-    deepest, pair = 0.0, ("", "")
-    for c in data.contact[: data.ncon] if data.ncon else []:
-        b1, b2 = model.geom_bodyid[c.geom[0]], model.geom_bodyid[c.geom[1]]
-        if ((b1 in hand_bodies and b2 in part_bodies) or (b2 in hand_bodies and b1 in part_bodies)) and -c.dist > deepest:
-            deepest, pair = -c.dist, (model.geom(c.geom[0]).name, model.geom(c.geom[1]).name)
-    return (deepest, pair) if which else deepest
+    if data.ncon == 0:
+        return (0.0, ("", "")) if which else 0.0
+    hand, part = np.zeros(model.nbody, bool), np.zeros(model.nbody, bool)
+    hand[list(hand_bodies)], part[list(part_bodies)] = True, True
+    geoms = data.contact.geom  # (ncon, 2)
+    b1, b2 = model.geom_bodyid[geoms[:, 0]], model.geom_bodyid[geoms[:, 1]]
+    depth = np.where((hand[b1] & part[b2]) | (hand[b2] & part[b1]), -data.contact.dist, 0.0)
+    k = int(np.argmax(depth))
+    deepest = max(float(depth[k]), 0.0)
+    return (deepest, (model.geom(geoms[k, 0]).name, model.geom(geoms[k, 1]).name)) if which else deepest
 
 
-def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), start=None):
+def _place(model, data):
+    """Poses and contacts of the state in data, no dynamics: all that kinematic checks need."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_collision(model, data)
+
+
+def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), start=None, clear_start=False):
     """Close one hand's fingers onto a part held fixed in its palm frame (an articulated tool
-    with its joints at part_joints), from open fingers or from the finger angles `start`;
+    with its joints at part_joints), from open fingers or from the finger angles `start` (first
+    moved out of the part with clear_start, for a retargeting fit);
     returns finger angles, which of them squeeze the part, and the finger joint names."""
     model = _copy_without_gravity(model)
     data = mujoco.MjData(model)
     hj = hand_joints(model, side)
     finger_names = [hj.names[k] for k in hj.finger]
     target = np.array([_closing_target(n, hj.lower[k], hj.upper[k], task) for n, k in zip(finger_names, hj.finger)])
+    if clear_start:  # a retargeting fit sets abduction and rotation; closing only flexes
+        flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
+        target = np.where(flexion, target, start)
     # Part at its grasp offset from the palm at the wrist's home pose; other part out of the way.
     home = np.array(HAND_HOME[side])
     part_adr = _part_qpos(model, part)
@@ -381,7 +395,7 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
     part_q = np.concatenate([home + part_pose_in_palm[:3], part_pose_in_palm[3:]])
     part_dof = model.body(part).dofadr[0]
-    joint_qpos, joint_dof = tool_joint_adr(model, task) if part == task.tool_name and part_joints else ([], [])
+    joint_qpos, joint_dof = tool_joint_adr(model, task) if part == task.tool_name and len(part_joints) else ([], [])
 
     def hold_step():  # one physics step with the part pinned in place
         data.qpos[part_adr: part_adr + 7] = part_q
@@ -396,6 +410,12 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     ctrl = np.zeros(len(finger_names)) if start is None else np.array(start, float)
     data.qpos[hj.qpos[hj.finger]] = ctrl
     hj.couple(data.qpos)
+    if clear_start:  # a retargeting fit may reach into the part: move each link out first
+        data.qpos[part_adr: part_adr + 7] = part_q
+        data.qpos[joint_qpos] = part_joints
+        ctrl = _back_off(model, data, hj, ctrl, part_bodies, both_ways=True)
+        data.qpos[hj.qpos[hj.finger]] = ctrl
+        hj.couple(data.qpos)
     moving = np.ones(len(finger_names), bool)
     touched = np.zeros(len(finger_names), bool)
     for _ in range(int(3 * tasks.FPS)):
@@ -417,25 +437,42 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
         data.ctrl[hj.ctrl[hj.finger]] = data.qpos[hj.qpos[hj.finger]]
         hold_step()
     data.qvel[:] = 0.0
-    q = _back_off(model, data, hj, data.qpos[hj.qpos[hj.finger]].copy(), part_bodies)
+    q = _back_off(model, data, hj, data.qpos[hj.qpos[hj.finger]].copy(), part_bodies, both_ways=clear_start)
     flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
     return q, touched & flexion, finger_names
 
 
-def _back_off(model, data, hj, q, part_bodies):
+def _back_off(model, data, hj, q, part_bodies, both_ways=False):
     """Open the finger joints q, distal first, until each link rests on the part's surface (soft
-    contacts under load sink in by millimetres; the reference should start from the surface)."""
+    contacts under load sink in by millimetres; the reference should start from the surface).
+    With both_ways, a joint may also turn the other way, whichever brings its links out."""
     joint_body = model.jnt_bodyid[[model.joint(hj.names[k]).id for k in hj.finger]]
+    lower, upper = hj.lower[hj.finger], hj.upper[hj.finger]
     q = q.copy()
+
+    def depth(q, moved):
+        data.qpos[hj.qpos[hj.finger]] = q
+        hj.couple(data.qpos)
+        _place(model, data)
+        return _hand_part_penetration(model, data, moved, part_bodies)
+
     for k in sorted(range(len(q)), key=lambda k: -_depth(model, joint_body[k])):
         moved = {b for b in range(model.nbody) if _is_below(model, b, int(joint_body[k]))}
-        while q[k] > hj.lower[hj.finger][k] + BACK_OFF_STEP:
-            data.qpos[hj.qpos[hj.finger]] = q
-            hj.couple(data.qpos)
-            mujoco.mj_forward(model, data)
-            if _hand_part_penetration(model, data, moved, part_bodies) <= SURFACE_TOLERANCE:
-                break
-            q[k] -= BACK_OFF_STEP
+        if not both_ways:
+            while q[k] > lower[k] + BACK_OFF_STEP and depth(q, moved) > SURFACE_TOLERANCE:
+                q[k] -= BACK_OFF_STEP
+            continue
+        best, best_depth = q.copy(), depth(q, moved)
+        for direction in (-1.0, 1.0):
+            trial, trial_depth = q.copy(), best_depth
+            while trial_depth > SURFACE_TOLERANCE and lower[k] <= trial[k] + direction * BACK_OFF_STEP <= upper[k]:
+                trial[k] += direction * BACK_OFF_STEP
+                trial_depth = depth(trial, moved)
+                if trial_depth < best_depth - 1e-6:
+                    best, best_depth = trial.copy(), trial_depth
+        q = best
+    data.qpos[hj.qpos[hj.finger]] = q
+    hj.couple(data.qpos)
     return q
 
 
@@ -456,7 +493,7 @@ def _back_off_frames(model, task, in_palm, tool_joint, q):
             data.qpos[joint_qpos] = tool_joint[t]
             data.qpos[hj.qpos[hj.finger]] = q[t]
             hj.couple(data.qpos)
-            mujoco.mj_forward(model, data)
+            _place(model, data)
             deep = _hand_part_penetration(model, data, hand_bodies, part_bodies) > SURFACE_TOLERANCE
             done[key] = _back_off(model, data, hj, q[t], part_bodies) if deep else q[t]
         out[t] = done[key]
@@ -502,8 +539,10 @@ def _wrist_ctrl(side, pos, mat):
     return np.concatenate([pos - np.array(HAND_HOME[side]), np.unwrap(euler_xyz(mat), axis=0)], 1)
 
 
-def synthesise_reference(task, hand):
-    """The full reference of a task for a hand: a dict of arrays (see `load_reference`)."""
+def synthesise_reference(task, hand, fit=None):
+    """The full reference of a task for a hand: a dict of arrays (see `load_reference`). `fit`
+    (from retargeting) replaces each side's part pose in the palm and the fingers' starting
+    angles: {side: (in_palm (7,), start (F,))}."""
     model = build_spec(task, hand, sensors=False).compile()
     hjs = [hand_joints(model, s) for s in SIDES]
     times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
@@ -520,7 +559,7 @@ def synthesise_reference(task, hand):
     preload = []
     for hj, side in zip(hjs, SIDES):
         part, in_palm, key = part_of_side[side]
-        in_palm = np.array(in_palm, float)
+        in_palm, start = (np.array(in_palm, float), None) if fit is None else fit[side]
         ctrl[:, hj.ctrl[hj.wrist]] = _wrist_ctrl(side, *pose_inv_mul(ref[key], in_palm))
         # The grasp: closed once, or for an articulated tool at each of task.grasp_at (angles of its
         # first joint) in turn, each closing from the grip before it, then interpolated over the
@@ -528,8 +567,8 @@ def synthesise_reference(task, hand):
         if side == "rh" and task.grasp_at:
             closed = []
             for a in task.grasp_at:
-                start = closed[-1][0] if closed else None
-                closed.append(close_grasp(model, side, part, in_palm, task, np.r_[a, tool_joint[0, 1:]], start))
+                closed.append(close_grasp(model, side, part, in_palm, task, np.r_[a, tool_joint[0, 1:]],
+                                          closed[-1][0] if closed else start, clear_start=not closed and start is not None))
             keys = np.array(task.grasp_at)
             order = np.argsort(keys)
             q_keys = np.array([c[0] for c in closed])[order]  # (K, F)
@@ -538,7 +577,7 @@ def synthesise_reference(task, hand):
             squeezable = np.any([c[1] for c in closed], 0)
             q_contact = _back_off_frames(model, task, in_palm, tool_joint, q_contact)
         else:
-            q, squeezable, _ = close_grasp(model, side, part, in_palm, task)
+            q, squeezable, _ = close_grasp(model, side, part, in_palm, task, start=start, clear_start=start is not None)
             q_contact = np.tile(q, (T, 1))
         # Pre-load: the largest squeeze past contact whose kinematic penetration stays in bounds.
         hand_bodies = {model.body(n).id for n in links if n.startswith(side)}
@@ -548,7 +587,7 @@ def synthesise_reference(task, hand):
             deepest = 0.0
             for frame in range(0, T, PRELOAD_CHECK_EVERY):
                 data.qpos[:] = _hand_state_qpos(model, hjs, task, {**ref, "ctrl": ctrl}, frame)
-                mujoco.mj_forward(model, data)
+                _place(model, data)
                 deepest = max(deepest, _hand_part_penetration(model, data, hand_bodies, part_bodies))
             if deepest <= PRELOAD_PENETRATION:
                 break
@@ -572,7 +611,7 @@ def _reference_kinematics(model, task, ref, label):
     link_pos, link_mat, tip_pos, tip_dist, part_dist, deepest = [], [], [], [], [], []
     for frame in range(len(ref["ctrl"])):
         data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, frame)
-        mujoco.mj_forward(model, data)
+        _place(model, data)
         link_pos.append(data.xpos[node_ids].copy())
         link_mat.append(data.xmat[node_ids].reshape(-1, 3, 3).copy())
         tip_pos.append(data.site_xpos[tip_sites].copy())
@@ -586,7 +625,7 @@ def _reference_kinematics(model, task, ref, label):
     if deepest.max() > MAX_PENETRATION:
         worst = int(deepest.argmax())
         data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, worst)
-        mujoco.mj_forward(model, data)
+        _place(model, data)
         pair = _hand_part_penetration(model, data, hand_all, tool_bodies | object_bodies, which=True)[1]
         raise RuntimeError(f"reference of {label}: {pair[0]} and {pair[1]} overlap by {1000 * deepest.max():.1f} mm "
                            f"at frame {worst} (limit {1000 * MAX_PENETRATION:.0f} mm)")
@@ -599,7 +638,8 @@ def load_reference(task, hand):
     """The cached reference (synthesised on first use; the cache key hashes its inputs)."""
     key = hashlib.sha1()
     task_files = sorted(os.path.join(HERE, "tasks", f) for f in os.listdir(os.path.join(HERE, "tasks")) if f.endswith(".py"))
-    for path in task_files + [hand_file(hand, "rh"), hand_file(hand, "lh")]:  # task files may import each other
+    hands = [hand_file(h, s) for h in sorted({hand, SOURCE_HAND}) for s in SIDES]  # retargeting reads the source
+    for path in task_files + hands:  # task files may import each other
         with open(path, "rb") as f:
             key.update(f.read())
     key.update(str(REFERENCE_VERSION).encode())
@@ -607,11 +647,112 @@ def load_reference(task, hand):
     if os.path.exists(path):
         with np.load(path) as f:
             return {k: (str(f[k]) if f[k].dtype.kind == "U" else f[k]) for k in f.files}
-    ref = synthesise_reference(task, hand)
+    ref = synthesise_reference(task, hand) if hand == SOURCE_HAND else retarget_reference(task, hand)
     os.makedirs(CACHE_DIR, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"
     np.savez(tmp, **ref)
     os.replace(tmp, path)
+    return ref
+
+
+# ---------------------------------------------------------------------------------------------
+# 3c. Retargeting: the ArtiMANO reference of a task mapped onto another hand by its keypoints
+
+SOURCE_HAND = "artimano"  # tasks synthesise their grasps for this hand; the others are retargeted
+RETARGET_ITERATIONS = 60  # damped least-squares iterations of the keypoint fit
+RETARGET_DAMPING = 1e-4  # lambda^2 of the damped least squares (m^2)
+RETARGET_CLEARANCE_TRIES = 4  # times the part may move out along the palm normal to fit the grasp
+MERGED_FINGERS = {"ring": ("ring", "pinky")}  # without a little finger, the ring tip tracks both (ManipTrans)
+
+
+def _fit_fingertips(model, data, hj, sites, targets, q, iterations):
+    """Damped least squares on one hand's finger joints (coupled joints folded into their leaders;
+    the wrist stays where q puts it) so that its tip sites reach targets (K, 3)."""
+    fold = [(int(np.nonzero(hj.dof[hj.finger] == lead)[0][0]), int(fol), c[1])
+            for lead, fol, c in zip(hj.leader_dof, hj.follower_dof, hj.coupling)]
+    jac_p = np.zeros((3, model.nv))
+    for _ in range(iterations):
+        data.qpos[hj.qpos] = q
+        hj.couple(data.qpos)
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        residual, jac = [], []
+        for site, target in zip(sites, targets):
+            mujoco.mj_jacSite(model, data, jac_p, None, site)
+            residual.append(target - data.site_xpos[site])
+            jac.append(jac_p.copy())
+        full = np.concatenate(jac)  # (3K, nv)
+        J = full[:, hj.dof[hj.finger]]
+        for col, follower, coef in fold:
+            J[:, col] += coef * full[:, follower]
+        r = np.concatenate(residual)
+        step = J.T @ np.linalg.solve(J @ J.T + RETARGET_DAMPING * np.eye(len(r)), r)
+        q[hj.finger] = np.clip(q[hj.finger] + step, hj.lower[hj.finger], hj.upper[hj.finger])
+    return q
+
+
+def _tip_rows(hj, side):
+    """(robot finger, ArtiMANO finger) pairs to match, and each row's index in a tip_pos frame."""
+    merge = "pinky" not in hj.fingers
+    rows = [(f, s) for f in hj.fingers for s in (MERGED_FINGERS.get(f, (f,)) if merge else (f,))]
+    return rows, [SIDES.index(side) * len(FINGERS) + FINGERS.index(s) for _, s in rows]
+
+
+def retarget_reference(task, hand):
+    """A task's reference for `hand`, from its ArtiMANO reference: the wrist keeps ArtiMANO's palm
+    pose (so the part keeps its pose in the palm, moved out along the palm normal where this
+    hand's palm is thicker), damped least squares with MuJoCo Jacobians fits the finger joints so
+    that the fingertips reach ArtiMANO's, and from that fit the grasp is closed in simulation onto
+    the part's surface, with a pre-load, as for ArtiMANO. The grasps are rigid in the palm (or
+    follow the tool's joint), so one fit per hand serves every frame; the fingertip error against
+    ArtiMANO's is printed over all frames."""
+    src = load_reference(task, SOURCE_HAND)
+    src_links = hand_link_names(build_spec(task, SOURCE_HAND, sensors=False).compile())
+    model = build_spec(task, hand, sensors=False).compile()
+    data = mujoco.MjData(model)
+    fit = {}
+    for side, part, in_palm in ((SIDES[0], task.tool_name, task.tool_in_palm), (SIDES[1], task.object_name, task.object_in_palm)):
+        hj = hand_joints(model, side)
+        rows, src_rows = _tip_rows(hj, side)
+        # Everything at the wrist's home pose (palm axes = world axes): the part at its pose in the
+        # palm, the other part out of the way, ArtiMANO's fingertips in the same palm frame.
+        home, in_palm = np.array(HAND_HOME[side]), np.array(in_palm, float)
+        palm = src_links.index(f"{side}_palm")
+        tips = home + (src["tip_pos"][0, src_rows] - src["link_pos"][0, palm]) @ src["link_mat"][0, palm]  # (K, 3)
+        data.qpos[:] = model.qpos0
+        other = task.object_name if part == task.tool_name else task.tool_name
+        data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
+        data.qpos[tool_joint_adr(model, task)[0]] = src["tool_joint"][0]
+        q = np.clip(np.zeros(len(hj.names)), hj.lower, hj.upper)
+        q = _fit_fingertips(model, data, hj, [model.site(f"{side}_{f}_tip").id for f, _ in rows], tips, q, RETARGET_ITERATIONS)
+        # A palm thicker than ArtiMANO's, or a link that cannot leave the part (a thumb base under
+        # the palm): move the part out along the palm normal (-z) until the closed grasp fits.
+        adr, hand_bodies = _part_qpos(model, part), _subtree(model, f"{side}_palm")
+        joints = np.r_[task.grasp_at[0], src["tool_joint"][0, 1:]] if (part == task.tool_name and task.grasp_at) else src["tool_joint"][0]
+        for _ in range(RETARGET_CLEARANCE_TRIES):
+            closed = close_grasp(model, side, part, in_palm, task, joints if part == task.tool_name else (),
+                                 start=q[hj.finger], clear_start=True)[0]
+            data.qpos[adr: adr + 7] = np.concatenate([home + in_palm[:3], in_palm[3:]])
+            data.qpos[hj.qpos[hj.finger]] = closed
+            hj.couple(data.qpos)
+            _place(model, data)
+            depth = _hand_part_penetration(model, data, hand_bodies, _subtree(model, part))
+            if depth <= PRELOAD_PENETRATION:
+                break
+            in_palm[2] -= depth - SURFACE_TOLERANCE
+        fit[side] = (in_palm, q[hj.finger])
+    ref = synthesise_reference(task, hand, fit)
+    # Fingertips of the closed grasps against ArtiMANO's, every frame.
+    hjs = [hand_joints(model, s) for s in SIDES]
+    first = np.cumsum([0] + [len(hj.fingers) for hj in hjs])
+    errors = []
+    for k, (hj, side) in enumerate(zip(hjs, SIDES)):
+        rows, src_rows = _tip_rows(hj, side)
+        ours = first[k] + np.array([hj.fingers.index(f) for f, _ in rows])
+        errors.append(np.linalg.norm(ref["tip_pos"][:, ours] - src["tip_pos"][:, src_rows], axis=-1))
+    ref["retarget_tip_error"] = np.concatenate(errors, 1)  # (T, matched tips of both hands) m
+    print(f"retargeted {task.name} from {SOURCE_HAND} to {hand}: fingertips {1000 * ref['retarget_tip_error'].mean():.1f} mm "
+          f"from ArtiMANO's on average, {1000 * ref['retarget_tip_error'].max():.1f} mm at worst")
     return ref
 
 
