@@ -43,7 +43,7 @@ HANDS = ("artimano", "shadow", "allegro", "inspire")
 SIDES = ("rh", "lh")  # right hand holds the tool, left hand the object
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 CACHE_DIR = os.path.join(HERE, ".cache")
-REFERENCE_VERSION = 11  # bump when the reference recipe changes: invalidates the cache
+REFERENCE_VERSION = 13  # bump when the reference recipe changes: invalidates the cache
 
 # Physics and control
 PHYSICS_DT = 1.0 / 240.0  # s; finer than 1/120 so that contacts on 12 g links stay stiff
@@ -539,10 +539,15 @@ def _wrist_ctrl(side, pos, mat):
     return np.concatenate([pos - np.array(HAND_HOME[side]), np.unwrap(euler_xyz(mat), axis=0)], 1)
 
 
-def synthesise_reference(task, hand, fit=None):
-    """The full reference of a task for a hand: a dict of arrays (see `load_reference`). `fit`
-    (from retargeting) replaces each side's part pose in the palm and the fingers' starting
-    angles: {side: (in_palm (7,), start (F,))}."""
+def synthesise_reference(task, hand):
+    """The full reference of a task for a hand: a dict of arrays (see `load_reference`)."""
+    model, ref = _synthesise_targets(task, hand)
+    return _reference_kinematics(model, task, ref, f"{task.name}/{hand}")
+
+
+def _synthesise_targets(task, hand, fit=None):
+    """(model, reference with poses and PD targets only). `fit` (from retargeting) replaces each
+    side's part pose in the palm and the fingers' starting angles: {side: (in_palm (7,), start (F,))}."""
     model = build_spec(task, hand, sensors=False).compile()
     hjs = [hand_joints(model, s) for s in SIDES]
     times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
@@ -594,7 +599,7 @@ def synthesise_reference(task, hand, fit=None):
         preload.append(squeeze)
     ref["ctrl"] = ctrl
     ref["preload"] = np.array(preload)
-    return _reference_kinematics(model, task, ref, f"{task.name}/{hand}")
+    return model, ref
 
 
 def _reference_kinematics(model, task, ref, label):
@@ -691,6 +696,30 @@ def _fit_fingertips(model, data, hj, sites, targets, q, iterations):
     return q
 
 
+def _clear_frames(model, task, ref, limit):
+    """Per frame, a hand with a link more than `limit` inside the tool or the object (a longer
+    finger in the other part's path) has its fingers moved out of it (either way), in place."""
+    data = mujoco.MjData(model)
+    hjs = [hand_joints(model, s) for s in SIDES]
+    parts = _subtree(model, task.tool_name) | _subtree(model, task.object_name)
+    links = [_subtree(model, f"{s}_palm") for s in SIDES]
+    for t in range(len(ref["ctrl"])):
+        data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, t)
+        _place(model, data)
+        for hj, own in zip(hjs, links):
+            if _hand_part_penetration(model, data, own, parts) <= limit:
+                continue
+            # From this frame's grasp, and from the previous frame's (cleared) fingers: the better.
+            tries = [ref["ctrl"][t, hj.ctrl[hj.finger]]] + ([ref["ctrl"][t - 1, hj.ctrl[hj.finger]]] if t else [])
+            results = []
+            for q in tries:
+                q = _back_off(model, data, hj, q, parts, both_ways=True)
+                results.append((_hand_part_penetration(model, data, own, parts), q))
+            ref["ctrl"][t, hj.ctrl[hj.finger]] = min(results, key=lambda r: r[0])[1]
+            data.qpos[:] = _hand_state_qpos(model, hjs, task, ref, t)
+            _place(model, data)
+
+
 def _tip_rows(hj, side):
     """(robot finger, ArtiMANO finger) pairs to match, and each row's index in a tip_pos frame."""
     merge = "pinky" not in hj.fingers
@@ -741,7 +770,9 @@ def retarget_reference(task, hand):
                 break
             in_palm[2] -= depth - SURFACE_TOLERANCE
         fit[side] = (in_palm, q[hj.finger])
-    ref = synthesise_reference(task, hand, fit)
+    model, ref = _synthesise_targets(task, hand, fit)
+    _clear_frames(model, task, ref, PRELOAD_PENETRATION)
+    ref = _reference_kinematics(model, task, ref, f"{task.name}/{hand}")
     # Fingertips of the closed grasps against ArtiMANO's, every frame.
     hjs = [hand_joints(model, s) for s in SIDES]
     first = np.cumsum([0] + [len(hj.fingers) for hj in hjs])
