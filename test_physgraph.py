@@ -887,3 +887,82 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
     fewer_links = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][1:]})
     with pytest.raises(ppo.UsageError, match="has another node structure than task scoop_bowl: hand links differ"):
         ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
+
+
+# ==============================================================================================
+# Hands: ArtiMANO, Shadow, Allegro, Inspire (one flag away), retargeting
+# ==============================================================================================
+
+FIVE = ["thumb", "index", "middle", "ring", "pinky"]
+HAND_FACTS = {  # links per hand, finger joints, finger actuators, coupled joints, fingers (FACTS.md 6)
+    "artimano": (16, 22, 22, 0, FIVE),
+    "shadow": (16, 22, 18, 4, FIVE),  # the two distal joints of each finger share an actuator
+    "allegro": (13, 16, 16, 0, ["thumb", "index", "middle", "ring"]),
+    "inspire": (12, 12, 6, 6, FIVE),  # each distal joint follows its proximal one
+}
+
+
+@pytest.mark.parametrize("hand", envlib.HANDS)
+def test_hand_graph_nodes_and_levels_come_from_its_mjcf(hand):
+    links_per_hand, joints, actuators, coupled, fingers = HAND_FACTS[hand]
+    task = tasks.get("cut_bread")
+    model = envlib.build_spec(task, hand).compile()
+    g = envlib.derive_graph(model, task)
+    names, level = g["node_names"], dict(zip(g["node_names"], g["node_level"]))
+    assert len(names) == 2 * links_per_hand + 2 and len(g["token_type"]) == 2 * (links_per_hand + 1) + 2
+    assert len(g["bone_edges"]) == 2 * (links_per_hand - 1) + 5
+    for side in envlib.SIDES:
+        hj = envlib.hand_joints(model, side)
+        assert hj.fingers == fingers and len(hj.finger) == actuators and len(hj.follower_qpos) == coupled
+        finger_joints = [model.joint(j).name for j in range(model.njnt)
+                         if model.joint(j).name.startswith(side) and "_wrist_" not in model.joint(j).name]
+        assert len(finger_joints) == joints
+        assert level[f"{side}_palm"] == 0
+        for f in fingers:  # levels run 1, 2, (3) from the palm out, and the tip link is the deepest
+            chain = [n for n in names if n.startswith(f"{side}_{f}")]
+            assert [level[n] for n in chain] == list(range(1, len(chain) + 1)) and hj.tip_body[fingers.index(f)] == chain[-1]
+    assert [n[3:] for n in names[:links_per_hand]] == [n[3:] for n in names[links_per_hand: 2 * links_per_hand]]
+
+
+@pytest.mark.parametrize("hand", ["shadow", "inspire"])
+def test_coupled_joints_follow_their_leaders_in_simulation(hand):
+    model = envlib.build_spec(tasks.get("cut_bread"), hand).compile()
+    data = mujoco.MjData(model)
+    hj = envlib.hand_joints(model, "rh")
+    data.ctrl[hj.ctrl[hj.wrist]] = 0.0
+    data.ctrl[hj.ctrl[hj.finger]] = 0.5 * hj.upper[hj.finger]
+    for _ in range(240):
+        mujoco.mj_step(model, data)
+    expected = hj.coupling[:, 0] + hj.coupling[:, 1] * data.qpos[hj.leader_qpos]
+    np.testing.assert_allclose(data.qpos[hj.follower_qpos], expected, atol=0.01)
+    assert (data.qpos[hj.leader_qpos] > 0.1).all()
+
+
+@pytest.mark.parametrize("hand", envlib.HANDS[1:])
+def test_every_task_builds_its_scene_and_graph_for_every_hand(hand):
+    links_per_hand = HAND_FACTS[hand][0]
+    for name in tasks.names():
+        task = tasks.get(name)
+        model = envlib.build_spec(task, hand).compile()
+        g = envlib.derive_graph(model, task)
+        assert g["node_names"][-2:] == [task.tool_name, task.object_name] and len(g["node_names"]) == 2 * links_per_hand + 2
+        assert model.nsensor == 2 * (2 * 2 * links_per_hand + 1)  # found + force per monitored pair
+
+
+RETARGET_TIP_TOLERANCE = 0.04  # m: mean fingertip distance to ArtiMANO's over the reference
+
+
+@pytest.mark.parametrize("hand", envlib.HANDS[1:])
+def test_retargeted_reference_fits_the_fingertips_and_replays_a_second(hand):
+    task = tasks.get("cut_bread")
+    ref, source = envlib.load_reference(task, hand), envlib.load_reference(task, "artimano")
+    assert ref["max_penetration"] <= envlib.MAX_PENETRATION
+    assert ref["retarget_tip_error"].mean() < RETARGET_TIP_TOLERANCE
+    np.testing.assert_allclose(ref["tool_pose"], source["tool_pose"])  # the same task motion
+    e = envlib.Env(task, hand, num_envs=2, random_start=False)
+    e.reset()
+    np.testing.assert_allclose(e.data(0).site_xpos[e.tip_site], e.ref["tip_pos"][0], atol=1e-6)  # reset = frame 0
+    for _ in range(60):
+        obs, reward, _, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+        assert info["diverged"] == 0 and torch.isfinite(obs["tokens"]).all() and torch.isfinite(reward).all()
+    assert obs["tokens"].shape == (2, 2 * (HAND_FACTS[hand][0] + 1) + 2, e.token_dim)
