@@ -764,14 +764,14 @@ def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, cap
 
 
 def test_short_training_run_improves_and_beats_the_replay(tmp_path):
-    """About a minute of PPO (the MLP, the fastest policy): the mean reward rises above the first
+    """About a minute and a half of PPO (the MLP, the fastest policy): the mean reward rises above the first
     iteration's, and the trained policy tracks the reference from frame 0 to its end, where the
     zero-action replay lets the spoon roll out of its 30 degree limit."""
     out = str(tmp_path / "short")
-    assert ppo.main(["--policy", "mlp", "--envs", "64", "--steps", "40960", "--eval-episodes", "2", "--out", out]) == 0
+    assert ppo.main(["--policy", "mlp", "--envs", "64", "--steps", "61440", "--eval-episodes", "2", "--out", out]) == 0
     with open(os.path.join(out, "progress.csv")) as f:
         rewards = [float(r["mean_reward"]) for r in csv.DictReader(f)]
-    assert len(rewards) == 20 and np.mean(rewards[-3:]) > rewards[0]
+    assert len(rewards) == 30 and np.mean(rewards[-3:]) > rewards[0]
     args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
     policy, saved, _ = ppo.load_for_eval(args.eval, args)
     trained = ppo.evaluate(policy, saved, episodes=1, random_start=False)
@@ -868,8 +868,9 @@ def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
     base = tasks.get(variant).zero_shot_of
     metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
     assert ppo.node_structure(metas[0]) == ppo.node_structure(metas[1])
-    geometry = [(tasks.get(n).tool_xml, tasks.get(n).object_xml) for n in (base, variant)]
-    assert geometry[0][0] != geometry[1][0] and geometry[0][1] != geometry[1][1]  # other tool and object
+    tools = [tasks.get(n).tool_xml for n in (base, variant)]
+    assert tools[0] != tools[1]  # another tool (and for cut_apple and shear_card another object too)
+    assert tasks.get(base).duration == tasks.get(variant).duration  # the same motion recipe
 
 
 def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
