@@ -38,8 +38,9 @@ Naming convention, from which env.py derives the graph without any table in Pyth
 Ranges are the Allegro V3 joint limits (rad); link lengths are the V3's (5.4 / 3.84 / ~4.1 cm).
 """
 import math
-import os
 import xml.etree.ElementTree as ET
+
+from mjcf_common import Mirror, add_palm, finish, fmt, new_hand, side_of, write_hands
 
 FINGERS = ("thumb", "index", "middle", "ring")
 
@@ -75,22 +76,15 @@ PALM_HALF = (KNUCKLE_X / 2, 0.050, 0.0125)  # half extents of the palm box (m): 
 PALM_MASS = 0.85
 FINGER_MASS = (0.080, 0.040, 0.030)  # proximal (with the merged base link), medial, distal
 THUMB_MASS = (0.100, 0.050, 0.035)
-# PD gains of the position actuators: wrist slides (N/m, N s/m), wrist hinges and fingers (N m/rad).
+# PD gains of the finger position actuators (N m/rad; the wrist's are in mjcf_common).
 # The finger joints are ArtiMANO's scaled for the Allegro's ~5x heavier links: the reflected
 # inertia of the geared joint (armature) dominates, so kp, kv, damping and armature are scaled by
 # the same factor, which keeps ArtiMANO's bandwidth (~7 Hz) and damping ratio (~0.8).
-WRIST_SLIDE_KP, WRIST_SLIDE_KV = 3000.0, 120.0
-WRIST_HINGE_KP, WRIST_HINGE_KV = 150.0, 4.0
 FINGER_SCALE = 5.0
 FINGER_KP, FINGER_KV = 4.0 * FINGER_SCALE, 0.12 * FINGER_SCALE
 JOINT_DAMPING, JOINT_ARMATURE = 0.02 * FINGER_SCALE, 0.002 * FINGER_SCALE
-WRIST_RANGE_M, WRIST_RANGE_RAD = 1.0, 3.1
 
 DEG = math.pi / 180.0
-
-
-def _fmt(values):
-    return " ".join(f"{v + 0.0:.6g}" for v in values)  # + 0.0: no "-0"
 
 
 def _mat_to_quat(r):
@@ -137,32 +131,16 @@ def _thumb_joints():
     }
 
 
-class Mirror:
-    """Maps right-hand quantities to the left hand (identity for the right)."""
-
-    def __init__(self, left):
-        self.s = -1.0 if left else 1.0
-
-    def pos(self, p):
-        return (p[0], self.s * p[1], p[2])
-
-    def axis(self, a):
-        return (self.s * a[0], a[1], self.s * a[2])
-
-    def quat(self, q):
-        return (q[0], self.s * q[1], q[2], self.s * q[3])
-
-
 def _add_link(parent, side, finger, level, pos, quat, length, radius, mass, joints, m):
-    body = ET.SubElement(parent, "body", name=f"{side}_{finger}{level}", pos=_fmt(m.pos(pos)))
+    body = ET.SubElement(parent, "body", name=f"{side}_{finger}{level}", pos=fmt(m.pos(pos)))
     if quat is not None:
-        body.set("quat", _fmt(m.quat(quat)))
+        body.set("quat", fmt(m.quat(quat)))
     for suffix, axis, (lo, hi) in joints[level]:
-        ET.SubElement(body, "joint", name=f"{side}_{finger}_{suffix}", axis=_fmt(m.axis(axis)),
+        ET.SubElement(body, "joint", name=f"{side}_{finger}_{suffix}", axis=fmt(m.axis(axis)),
                       range=f"{lo:.5f} {hi:.5f}")
     if level < 3:
         ET.SubElement(body, "geom", name=f"{side}_{finger}{level}_geom", type="capsule",
-                      fromto=_fmt((0, 0, 0) + m.pos((length, 0, 0))), size=f"{radius:.4f}",
+                      fromto=fmt((0, 0, 0) + m.pos((length, 0, 0))), size=f"{radius:.4f}",
                       mass=f"{mass}")
     else:
         # Distal link: the round fingertip, a sphere whose far surface is at `length`, then a
@@ -170,41 +148,21 @@ def _add_link(parent, side, finger, level, pos, quat, length, radius, mass, join
         # which env.py takes as the fingertip geom (its distances to the tool and object).
         centre = length - TIP_RADIUS
         ET.SubElement(body, "geom", name=f"{side}_{finger}_tip_geom", type="sphere",
-                      pos=_fmt(m.pos((centre, 0, 0))), size=f"{TIP_RADIUS:.4f}", mass=f"{0.6 * mass:.4g}")
+                      pos=fmt(m.pos((centre, 0, 0))), size=f"{TIP_RADIUS:.4f}", mass=f"{0.6 * mass:.4g}")
         ET.SubElement(body, "geom", name=f"{side}_{finger}{level}_geom", type="capsule",
-                      fromto=_fmt((0, 0, 0) + m.pos((centre, 0, 0))), size=f"{radius:.4f}",
+                      fromto=fmt((0, 0, 0) + m.pos((centre, 0, 0))), size=f"{radius:.4f}",
                       mass=f"{0.4 * mass:.4g}")
-        ET.SubElement(body, "site", name=f"{side}_{finger}_tip", pos=_fmt(m.pos((length, 0, 0))),
+        ET.SubElement(body, "site", name=f"{side}_{finger}_tip", pos=fmt(m.pos((length, 0, 0))),
                       size="0.004")
     return body
 
 
 def build(left):
-    side = "lh" if left else "rh"
-    m = Mirror(left)
-    root = ET.Element("mujoco", model=f"allegro_{'left' if left else 'right'}")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    default = ET.SubElement(root, "default")
-    hand = ET.SubElement(default, "default", attrib={"class": f"{side}_hand"})
-    # Hand geoms: contype 1 / conaffinity 2, so the hands never collide with themselves or each
-    # other but do collide with the table, tool and object (contype 2, conaffinity 3).
-    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="3.0 0.02 0.001",
-                  solref="0.008 1", rgba="0.2 0.2 0.22 1")
-    ET.SubElement(hand, "joint", damping=f"{JOINT_DAMPING:.4g}", armature=f"{JOINT_ARMATURE:.4g}",
-                  limited="true")
-    ET.SubElement(hand, "position", kp=f"{FINGER_KP:.4g}", kv=f"{FINGER_KV:.4g}")
-    world = ET.SubElement(root, "worldbody")
-    palm = ET.SubElement(world, "body", name=f"{side}_palm", childclass=f"{side}_hand", gravcomp="1")
-    for k, axis in enumerate(("x", "y", "z")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", type="slide", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_M} {WRIST_RANGE_M}", damping="0", armature="0")
-    for k, axis in enumerate(("rx", "ry", "rz")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_RAD} {WRIST_RANGE_RAD}", damping="0", armature="0.01")
-    ET.SubElement(palm, "geom", name=f"{side}_palm_geom", type="box", size=_fmt(PALM_HALF),
-                  pos=_fmt(m.pos((PALM_HALF[0], 0.0, 0.0))), mass=f"{PALM_MASS}")
+    side, m = side_of(left), Mirror(left)
+    root, world = new_hand(f"allegro_{'left' if left else 'right'}", side, rgba="0.2 0.2 0.22 1",
+                           damping=f"{JOINT_DAMPING:.4g}", armature=f"{JOINT_ARMATURE:.4g}",
+                           kp=f"{FINGER_KP:.4g}", kv=f"{FINGER_KV:.4g}")
+    palm = add_palm(world, side, m, PALM_HALF, PALM_MASS)
     for finger in FINGERS:
         if finger == "thumb":
             pos, quat, lengths, radii, masses, joints = (THUMB_BASE, _thumb_quat(), THUMB_LENGTHS,
@@ -218,27 +176,8 @@ def build(left):
             link_pos = pos if level == 1 else (lengths[level - 2], 0.0, 0.0)
             parent = _add_link(parent, side, finger, level, link_pos, quat if level == 1 else None,
                                lengths[level - 1], radii[level - 1], masses[level - 1], joints, m)
-    # Every body of the hand is gravity compensated: the actuators only track the reference.
-    for body in palm.iter("body"):
-        body.set("gravcomp", "1")
-    actuator = ET.SubElement(root, "actuator")
-    for joint in palm.iter("joint"):
-        name = joint.get("name")
-        attrib = {"name": name, "joint": name, "class": f"{side}_hand"}
-        if "_wrist_" in name:
-            slide = joint.get("type") == "slide"
-            attrib["kp"] = f"{WRIST_SLIDE_KP if slide else WRIST_HINGE_KP}"
-            attrib["kv"] = f"{WRIST_SLIDE_KV if slide else WRIST_HINGE_KV}"
-            attrib["forcerange"] = "-200 200" if slide else "-20 20"
-        ET.SubElement(actuator, "position", attrib=attrib)
-    ET.indent(root)
-    return ET.tostring(root, encoding="unicode") + "\n"
+    return finish(root, palm, side)
 
 
 if __name__ == "__main__":
-    here = os.path.dirname(os.path.abspath(__file__))
-    for left, name in ((False, "allegro_right.xml"), (True, "allegro_left.xml")):
-        header = "<!-- Generated by hands/make_allegro.py; edit that script, not this file. -->\n"
-        with open(os.path.join(here, name), "w") as f:
-            f.write(header + build(left))
-        print("wrote", name)
+    write_hands(__file__, "allegro", build)

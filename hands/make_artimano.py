@@ -21,8 +21,9 @@ Naming convention, from which env.py derives the graph without any table in Pyth
 Lengths are the MANO mean-shape segments (FACTS.md section 6); ranges are ArtiMANO's.
 """
 import math
-import os
 import xml.etree.ElementTree as ET
+
+from mjcf_common import Mirror, add_palm, finish, fmt, new_hand, quat_mul, side_of, write_hands
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 
@@ -58,45 +59,20 @@ THUMB_JOINTS = {
 
 PALM_HALF = (0.047, 0.042, 0.012)  # half extents of the palm box (m); box centre at x = 0.047
 PALM_MASS, LINK_MASS = 0.35, 0.012  # kg
-# PD gains of the position actuators: wrist slides (N/m, N s/m), wrist hinges and fingers (N m/rad).
-WRIST_SLIDE_KP, WRIST_SLIDE_KV = 3000.0, 120.0
-WRIST_HINGE_KP, WRIST_HINGE_KV = 150.0, 4.0
+# PD gains of the finger position actuators (N m/rad, N m s/rad); the wrist's are in mjcf_common.
 FINGER_KP, FINGER_KV = 4.0, 0.12
-WRIST_RANGE_M, WRIST_RANGE_RAD = 1.0, 3.1
 
 
 def _fmt(values):
-    return " ".join(f"{v:.6g}" for v in values)
-
-
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+    """This hand's number format: it keeps "-0" in the mirrored file."""
+    return fmt(values, minus_zero=True)
 
 
 def _thumb_quat():
     rx, _, rz = (a * DEG for a in THUMB_EULER_DEG)
     qz = (math.cos(rz / 2), 0.0, 0.0, math.sin(rz / 2))
     qx = (math.cos(rx / 2), math.sin(rx / 2), 0.0, 0.0)
-    return _quat_mul(qz, qx)
-
-
-class Mirror:
-    """Maps right-hand quantities to the left hand (identity for the right)."""
-
-    def __init__(self, left):
-        self.s = -1.0 if left else 1.0
-
-    def pos(self, p):
-        return (p[0], self.s * p[1], p[2])
-
-    def axis(self, a):
-        return (self.s * a[0], a[1], self.s * a[2])
-
-    def quat(self, q):
-        return (q[0], self.s * q[1], q[2], self.s * q[3])
+    return quat_mul(qz, qx)
 
 
 def _add_link(parent, side, finger, level, pos, quat, length, radius, joints, m):
@@ -116,30 +92,11 @@ def _add_link(parent, side, finger, level, pos, quat, length, radius, joints, m)
 
 
 def build(left):
-    side = "lh" if left else "rh"
-    m = Mirror(left)
-    root = ET.Element("mujoco", model=f"artimano_{'left' if left else 'right'}")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    default = ET.SubElement(root, "default")
-    hand = ET.SubElement(default, "default", attrib={"class": f"{side}_hand"})
-    # Hand geoms: contype 1 / conaffinity 2, so the hands never collide with themselves or each
-    # other but do collide with the table, tool and object (contype 2, conaffinity 3).
-    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="3.0 0.02 0.001",
-                  solref="0.008 1", rgba="0.85 0.7 0.6 1")
-    ET.SubElement(hand, "joint", damping="0.05", armature="0.002", limited="true")
-    ET.SubElement(hand, "position", kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
-    world = ET.SubElement(root, "worldbody")
-    palm = ET.SubElement(world, "body", name=f"{side}_palm", childclass=f"{side}_hand", gravcomp="1")
-    for k, axis in enumerate(("x", "y", "z")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", type="slide", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_M} {WRIST_RANGE_M}", damping="0", armature="0")
-    for k, axis in enumerate(("rx", "ry", "rz")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_RAD} {WRIST_RANGE_RAD}", damping="0", armature="0.01")
-    ET.SubElement(palm, "geom", name=f"{side}_palm_geom", type="box", size=_fmt(PALM_HALF),
-                  pos=_fmt(m.pos((PALM_HALF[0], 0.0, 0.0))), mass=f"{PALM_MASS}")
+    side, m = side_of(left), Mirror(left)
+    root, world = new_hand(f"artimano_{'left' if left else 'right'}", side, rgba="0.85 0.7 0.6 1",
+                           damping="0.05", armature="0.002",
+                           kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
+    palm = add_palm(world, side, m, PALM_HALF, PALM_MASS, minus_zero=True)
     for finger in FINGERS:
         if finger == "thumb":
             parent, pos, quat, lengths, radii, joints = palm, THUMB_CMC, _thumb_quat(), THUMB_LENGTHS, THUMB_RADIUS, THUMB_JOINTS
@@ -150,27 +107,8 @@ def build(left):
             link_pos = pos if level == 1 else (lengths[level - 2], 0.0, 0.0)
             parent = _add_link(parent, side, finger, level, link_pos, quat if level == 1 else None,
                                lengths[level - 1], radii[level - 1], joints, m)
-    # Every body of the hand is gravity compensated: the actuators only track the reference.
-    for body in palm.iter("body"):
-        body.set("gravcomp", "1")
-    actuator = ET.SubElement(root, "actuator")
-    for joint in palm.iter("joint"):
-        name = joint.get("name")
-        attrib = {"name": name, "joint": name, "class": f"{side}_hand"}
-        if "_wrist_" in name:
-            slide = joint.get("type") == "slide"
-            attrib["kp"] = f"{WRIST_SLIDE_KP if slide else WRIST_HINGE_KP}"
-            attrib["kv"] = f"{WRIST_SLIDE_KV if slide else WRIST_HINGE_KV}"
-            attrib["forcerange"] = "-200 200" if slide else "-20 20"
-        ET.SubElement(actuator, "position", attrib=attrib)
-    ET.indent(root)
-    return ET.tostring(root, encoding="unicode") + "\n"
+    return finish(root, palm, side)
 
 
 if __name__ == "__main__":
-    here = os.path.dirname(os.path.abspath(__file__))
-    for left, name in ((False, "artimano_right.xml"), (True, "artimano_left.xml")):
-        header = "<!-- Generated by hands/make_artimano.py; edit that script, not this file. -->\n"
-        with open(os.path.join(here, name), "w") as f:
-            f.write(header + build(left))
-        print("wrote", name)
+    write_hands(__file__, "artimano", build)

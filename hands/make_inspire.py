@@ -28,8 +28,9 @@ Naming convention, from which env.py derives the graph without any table in Pyth
   equality one joint equality per follower joint (pip on mcp, thumb mcp and ip on cmc_flex).
 """
 import math
-import os
 import xml.etree.ElementTree as ET
+
+from mjcf_common import Mirror, add_couplings, add_palm, finish, fmt, new_hand, side_of, write_hands
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 
@@ -71,19 +72,17 @@ PALM_MASS = 0.405
 FINGER_LINK_MASS = (0.015, 0.010)
 THUMB_LINK_MASS = (0.020, 0.015, 0.010)
 
-# PD gains of the position actuators: wrist slides (N/m, N s/m), wrist hinges and fingers (N m/rad).
-WRIST_SLIDE_KP, WRIST_SLIDE_KV = 3000.0, 120.0
-WRIST_HINGE_KP, WRIST_HINGE_KV = 150.0, 4.0
+# PD gains of the finger position actuators (N m/rad; the wrist's are in mjcf_common).
 # Each leader also drags its followers (their armature and damping reflected through the coupling,
 # ~2.3x the leader's own), so ArtiMANO's kp 4 / kv 0.12 is scaled up: same damping ratio (~0.85),
 # about 1.5x the bandwidth, and a ramp lag (kv + damping) * speed / kp of ~0.03 rad at 1 rad/s.
 FINGER_KP, FINGER_KV = 20.0, 0.4
 JOINT_DAMPING, JOINT_ARMATURE = 0.05, 0.002  # the slow geared linear drives: ArtiMANO's values
-WRIST_RANGE_M, WRIST_RANGE_RAD = 1.0, 3.1
 
 
 def _fmt(values):
-    return " ".join(f"{v:.6g}" for v in values)
+    """This hand's number format: it keeps "-0" in the mirrored file."""
+    return fmt(values, minus_zero=True)
 
 
 def _yaw_quat(deg):
@@ -96,22 +95,6 @@ def _to_body(q, v):
     yaw = 2.0 * math.atan2(q[3], q[0])
     c, s = math.cos(yaw), math.sin(yaw)
     return (c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
-
-
-class Mirror:
-    """Maps right-hand quantities to the left hand (identity for the right)."""
-
-    def __init__(self, left):
-        self.s = -1.0 if left else 1.0
-
-    def pos(self, p):
-        return (p[0], self.s * p[1], p[2])
-
-    def axis(self, a):
-        return (self.s * a[0], a[1], self.s * a[2])
-
-    def quat(self, q):
-        return (q[0], self.s * q[1], q[2], self.s * q[3])
 
 
 FLEX_AXIS = (0.0, 1.0, 0.0)  # flexion about the link's y: x (along the link) turns towards -z
@@ -152,30 +135,11 @@ def _add_link(parent, side, finger, level, last, pos, quat, length, radius, mass
 
 
 def build(left):
-    side = "lh" if left else "rh"
-    m = Mirror(left)
-    root = ET.Element("mujoco", model=f"inspire_{'left' if left else 'right'}")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    default = ET.SubElement(root, "default")
-    hand = ET.SubElement(default, "default", attrib={"class": f"{side}_hand"})
-    # Hand geoms: contype 1 / conaffinity 2, so the hands never collide with themselves or each
-    # other but do collide with the table, tool and object (contype 2, conaffinity 3).
-    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="3.0 0.02 0.001",
-                  solref="0.008 1", rgba="0.75 0.75 0.78 1")
-    ET.SubElement(hand, "joint", damping=f"{JOINT_DAMPING}", armature=f"{JOINT_ARMATURE}", limited="true")
-    ET.SubElement(hand, "position", kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
-    world = ET.SubElement(root, "worldbody")
-    palm = ET.SubElement(world, "body", name=f"{side}_palm", childclass=f"{side}_hand", gravcomp="1")
-    for k, axis in enumerate(("x", "y", "z")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", type="slide", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_M} {WRIST_RANGE_M}", damping="0", armature="0")
-    for k, axis in enumerate(("rx", "ry", "rz")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_RAD} {WRIST_RANGE_RAD}", damping="0", armature="0.01")
-    ET.SubElement(palm, "geom", name=f"{side}_palm_geom", type="box", size=_fmt(PALM_HALF),
-                  pos=_fmt(m.pos((PALM_HALF[0], 0.0, 0.0))), mass=f"{PALM_MASS}")
+    side, m = side_of(left), Mirror(left)
+    root, world = new_hand(f"inspire_{'left' if left else 'right'}", side, rgba="0.75 0.75 0.78 1",
+                           damping=f"{JOINT_DAMPING}", armature=f"{JOINT_ARMATURE}",
+                           kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
+    palm = add_palm(world, side, m, PALM_HALF, PALM_MASS, minus_zero=True)
     couplings = []
     for finger in FINGERS:
         if finger == "thumb":
@@ -192,36 +156,11 @@ def build(left):
             parent = _add_link(parent, side, finger, level, level == levels, link_pos,
                                quat if level == 1 else None, lengths[level - 1], radii[level - 1],
                                masses[level - 1], joints, m)
-    # Every body of the hand is gravity compensated: the actuators only track the reference.
-    for body in palm.iter("body"):
-        body.set("gravcomp", "1")
-    followers = set()
-    equality = ET.SubElement(root, "equality")
-    for finger, (follower, leader, coef) in couplings:
-        follower, leader = f"{side}_{finger}_{follower}", f"{side}_{finger}_{leader}"
-        followers.add(follower)
-        ET.SubElement(equality, "joint", name=f"{follower}_coupling", joint1=follower, joint2=leader,
-                      polycoef=f"0 {coef} 0 0 0", solref=COUPLING_SOLREF)
-    actuator = ET.SubElement(root, "actuator")
-    for joint in palm.iter("joint"):
-        name = joint.get("name")
-        if name in followers:
-            continue
-        attrib = {"name": name, "joint": name, "class": f"{side}_hand"}
-        if "_wrist_" in name:
-            slide = joint.get("type") == "slide"
-            attrib["kp"] = f"{WRIST_SLIDE_KP if slide else WRIST_HINGE_KP}"
-            attrib["kv"] = f"{WRIST_SLIDE_KV if slide else WRIST_HINGE_KV}"
-            attrib["forcerange"] = "-200 200" if slide else "-20 20"
-        ET.SubElement(actuator, "position", attrib=attrib)
-    ET.indent(root)
-    return ET.tostring(root, encoding="unicode") + "\n"
+    pairs = [(f"{side}_{finger}_{follower}", f"{side}_{finger}_{leader}", f"0 {coef} 0 0 0")
+             for finger, (follower, leader, coef) in couplings]
+    followers = add_couplings(root, pairs, solref=COUPLING_SOLREF)
+    return finish(root, palm, side, followers)
 
 
 if __name__ == "__main__":
-    here = os.path.dirname(os.path.abspath(__file__))
-    for left, name in ((False, "inspire_right.xml"), (True, "inspire_left.xml")):
-        header = "<!-- Generated by hands/make_inspire.py; edit that script, not this file. -->\n"
-        with open(os.path.join(here, name), "w") as f:
-            f.write(header + build(left))
-        print("wrote", name)
+    write_hands(__file__, "inspire", build)

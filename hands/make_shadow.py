@@ -47,8 +47,10 @@ Naming convention, from which env.py derives the graph without any table in Pyth
   equality {side}_{finger}_dip_coupling: joint1 (follower) = 1.0 x joint2 (leader)
 """
 import math
-import os
 import xml.etree.ElementTree as ET
+
+from mjcf_common import (Mirror, add_couplings, add_palm, finish, fmt, new_hand, quat_mul, side_of,
+                         write_hands)
 
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 
@@ -102,68 +104,38 @@ PALM_MASS = 0.30
 FINGER_MASS = (0.038, 0.017, 0.013)
 METACARPAL_MASS = 0.030
 THUMB_MASS = (0.050, 0.025, 0.017)
-# PD gains of the position actuators: wrist slides (N/m, N s/m), wrist hinges and fingers
-# (N m/rad, N m s/rad). The wrist is ArtiMANO's. A Shadow finger has about twice the link inertia
-# of an ArtiMANO finger about its knuckle (~1.6e-4 vs ~0.8e-4 kg m^2) and its J2 actuator also
+# PD gains of the finger position actuators (N m/rad, N m s/rad; the wrist's are in mjcf_common).
+# A Shadow finger has about twice the link inertia of an ArtiMANO finger about its knuckle
+# (~1.6e-4 vs ~0.8e-4 kg m^2) and its J2 actuator also
 # drives the coupled J1, so from ArtiMANO's kp 4 / kv 0.12 / damping 0.05 / armature 0.002 the
 # gains are raised to kp 12 / kv 0.3 with armature 0.003: J3 (inertia ~3.2e-3 with armature)
 # ~62 rad/s at damping ratio ~0.9, J2 + J1 (~6e-3) ~45 rad/s at ~0.75; a 1.1 rad/s ramp lags by
 # < 0.04 rad, a 0.5 rad step overshoots by < 5 %.
-WRIST_SLIDE_KP, WRIST_SLIDE_KV = 3000.0, 120.0
-WRIST_HINGE_KP, WRIST_HINGE_KV = 150.0, 4.0
 FINGER_KP, FINGER_KV = 12.0, 0.3
 JOINT_DAMPING, JOINT_ARMATURE = 0.05, 0.003
-WRIST_RANGE_M, WRIST_RANGE_RAD = 1.0, 3.1
 TIP_SITE_SIZE = 0.004
-
-
-def _fmt(values):
-    return " ".join(f"{v + 0.0:.6g}" for v in values)  # + 0.0: no "-0" in the mirrored file
-
-
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
 def _thumb_quat():
     yaw, roll = math.radians(THUMB_YAW_DEG), math.radians(THUMB_ROLL_DEG)
     qz = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
     qx = (math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0)
-    return _quat_mul(qz, qx)
-
-
-class Mirror:
-    """Maps right-hand quantities to the left hand (identity for the right)."""
-
-    def __init__(self, left):
-        self.s = -1.0 if left else 1.0
-
-    def pos(self, p):
-        return (p[0], self.s * p[1], p[2])
-
-    def axis(self, a):
-        return (self.s * a[0], a[1], self.s * a[2])
-
-    def quat(self, q):
-        return (q[0], self.s * q[1], q[2], self.s * q[3])
+    return quat_mul(qz, qx)
 
 
 def _joint(body, name, axis, rng, m, pos=None):
     joint = ET.SubElement(body, "joint", name=name)
     if pos is not None:
-        joint.set("pos", _fmt(m.pos(pos)))
-    joint.set("axis", _fmt(m.axis(axis)))
+        joint.set("pos", fmt(m.pos(pos)))
+    joint.set("axis", fmt(m.axis(axis)))
     joint.set("range", f"{rng[0]:.5f} {rng[1]:.5f}")
     return joint
 
 
 def _add_link(parent, side, finger, level, pos, quat, length, radius, mass, joints, m):
-    body = ET.SubElement(parent, "body", name=f"{side}_{finger}{level}", pos=_fmt(m.pos(pos)))
+    body = ET.SubElement(parent, "body", name=f"{side}_{finger}{level}", pos=fmt(m.pos(pos)))
     if quat is not None:
-        body.set("quat", _fmt(m.quat(quat)))
+        body.set("quat", fmt(m.quat(quat)))
     if finger == "pinky" and level == 1:  # LFJ5 first: it is the most proximal joint of the chain
         cmc = tuple(c - k for c, k in zip(PINKY_CMC, KNUCKLE["pinky"]))
         _joint(body, f"{side}_pinky_cmc", PINKY_CMC_AXIS, PINKY_CMC_RANGE, m, pos=cmc)
@@ -172,43 +144,24 @@ def _add_link(parent, side, finger, level, pos, quat, length, radius, mass, join
     # The distal capsule ends (with its cap) at the fingertip: its segment is shorter by a radius.
     end = length - radius if level == 3 else length
     ET.SubElement(body, "geom", name=f"{side}_{finger}{level}_geom", type="capsule",
-                  fromto=_fmt((0, 0, 0) + m.pos((end, 0, 0))), size=f"{radius:.4f}", mass=f"{mass}")
+                  fromto=fmt((0, 0, 0) + m.pos((end, 0, 0))), size=f"{radius:.4f}", mass=f"{mass}")
     if finger == "pinky" and level == 1:  # the metacarpal, from LFJ5 to the knuckle (in the palm at rest)
         cmc_x = PINKY_CMC[0] - KNUCKLE["pinky"][0]
         ET.SubElement(body, "geom", name=f"{side}_pinky1_metacarpal_geom", type="capsule",
-                      fromto=_fmt(m.pos((cmc_x + METACARPAL_RADIUS, 0, 0)) + m.pos((-radius, 0, 0))),
+                      fromto=fmt(m.pos((cmc_x + METACARPAL_RADIUS, 0, 0)) + m.pos((-radius, 0, 0))),
                       size=f"{METACARPAL_RADIUS:.4f}", mass=f"{METACARPAL_MASS}")
     if level == 3:
-        ET.SubElement(body, "site", name=f"{side}_{finger}_tip", pos=_fmt(m.pos((length, 0, 0))),
+        ET.SubElement(body, "site", name=f"{side}_{finger}_tip", pos=fmt(m.pos((length, 0, 0))),
                       size=f"{TIP_SITE_SIZE}")
     return body
 
 
 def build(left):
-    side = "lh" if left else "rh"
-    m = Mirror(left)
-    root = ET.Element("mujoco", model=f"shadow_{'left' if left else 'right'}")
-    ET.SubElement(root, "compiler", angle="radian", autolimits="true")
-    default = ET.SubElement(root, "default")
-    hand = ET.SubElement(default, "default", attrib={"class": f"{side}_hand"})
-    # Hand geoms: contype 1 / conaffinity 2, so the hands never collide with themselves or each
-    # other but do collide with the table, tool and object (contype 2, conaffinity 3).
-    ET.SubElement(hand, "geom", contype="1", conaffinity="2", condim="4", friction="3.0 0.02 0.001",
-                  solref="0.008 1", rgba="0.25 0.25 0.28 1")
-    ET.SubElement(hand, "joint", damping=f"{JOINT_DAMPING}", armature=f"{JOINT_ARMATURE}", limited="true")
-    ET.SubElement(hand, "position", kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
-    world = ET.SubElement(root, "worldbody")
-    palm = ET.SubElement(world, "body", name=f"{side}_palm", childclass=f"{side}_hand", gravcomp="1")
-    for k, axis in enumerate(("x", "y", "z")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", type="slide", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_M} {WRIST_RANGE_M}", damping="0", armature="0")
-    for k, axis in enumerate(("rx", "ry", "rz")):
-        unit = tuple(1.0 if i == k else 0.0 for i in range(3))
-        ET.SubElement(palm, "joint", name=f"{side}_wrist_{axis}", axis=_fmt(unit),
-                      range=f"{-WRIST_RANGE_RAD} {WRIST_RANGE_RAD}", damping="0", armature="0.01")
-    ET.SubElement(palm, "geom", name=f"{side}_palm_geom", type="box", size=_fmt(PALM_HALF),
-                  pos=_fmt(m.pos((PALM_HALF[0], 0.0, 0.0))), mass=f"{PALM_MASS}")
+    side, m = side_of(left), Mirror(left)
+    root, world = new_hand(f"shadow_{'left' if left else 'right'}", side, rgba="0.25 0.25 0.28 1",
+                           damping=f"{JOINT_DAMPING}", armature=f"{JOINT_ARMATURE}",
+                           kp=f"{FINGER_KP}", kv=f"{FINGER_KV}")
+    palm = add_palm(world, side, m, PALM_HALF, PALM_MASS)
     for finger in FINGERS:
         if finger == "thumb":
             pos, quat, lengths, radii, masses, joints = (THUMB_BASE, _thumb_quat(), THUMB_LENGTHS,
@@ -221,38 +174,12 @@ def build(left):
             link_pos = pos if level == 1 else (lengths[level - 2], 0.0, 0.0)
             parent = _add_link(parent, side, finger, level, link_pos, quat if level == 1 else None,
                                lengths[level - 1], radii[level - 1], masses[level - 1], joints, m)
-    # Every body of the hand is gravity compensated: the actuators only track the reference.
-    for body in palm.iter("body"):
-        body.set("gravcomp", "1")
     # Couplings: each finger's J1 follows its J2 (follower = COEF x leader) and has no actuator.
-    equality = ET.SubElement(root, "equality")
-    followers = set()
-    for finger in FINGERS[1:]:
-        for follower, (leader, coef) in COUPLED.items():
-            name = f"{side}_{finger}_{follower}"
-            followers.add(name)
-            ET.SubElement(equality, "joint", name=f"{name}_coupling", joint1=name,
-                          joint2=f"{side}_{finger}_{leader}", polycoef=_fmt((0, coef, 0, 0, 0)))
-    actuator = ET.SubElement(root, "actuator")
-    for joint in palm.iter("joint"):
-        name = joint.get("name")
-        if name in followers:
-            continue
-        attrib = {"name": name, "joint": name, "class": f"{side}_hand"}
-        if "_wrist_" in name:
-            slide = joint.get("type") == "slide"
-            attrib["kp"] = f"{WRIST_SLIDE_KP if slide else WRIST_HINGE_KP}"
-            attrib["kv"] = f"{WRIST_SLIDE_KV if slide else WRIST_HINGE_KV}"
-            attrib["forcerange"] = "-200 200" if slide else "-20 20"
-        ET.SubElement(actuator, "position", attrib=attrib)
-    ET.indent(root)
-    return ET.tostring(root, encoding="unicode") + "\n"
+    pairs = [(f"{side}_{finger}_{follower}", f"{side}_{finger}_{leader}", fmt((0, coef, 0, 0, 0)))
+             for finger in FINGERS[1:] for follower, (leader, coef) in COUPLED.items()]
+    followers = add_couplings(root, pairs)
+    return finish(root, palm, side, followers)
 
 
 if __name__ == "__main__":
-    here = os.path.dirname(os.path.abspath(__file__))
-    for left, name in ((False, "shadow_right.xml"), (True, "shadow_left.xml")):
-        header = "<!-- Generated by hands/make_shadow.py; edit that script, not this file. -->\n"
-        with open(os.path.join(here, name), "w") as f:
-            f.write(header + build(left))
-        print("wrote", name)
+    write_hands(__file__, "shadow", build)
