@@ -1,21 +1,28 @@
 """Batched MuJoCo environment for bimanual hand-tool-object reference tracking.
 
     from env import Env
-    env = Env(task="spread_bread", hand="artimano", num_envs=64)
+    env = Env(task="spread_bread", hand="artimano", num_envs=64)   # or task="my_reference.npz"
     obs = env.reset()                                   # dict of batch-first torch tensors
     obs, reward, terminated, truncated, info = env.step(torch.zeros(64, env.num_actions))
+
+    python env.py cut_bread --hand shadow      # build a reference, replay it with zero actions, report
+    python env.py cut_bread --save ref.npz     # also write the reference in the .npz file schema
 
 What happens here, top to bottom:
 1. Scene assembly (MjSpec): a table, the right and left hand MJCF from hands/, the task's tool
    (right hand) and object (left hand) with free joints, and one contact sensor per monitored
-   pair (every hand link with the tool and with the object, and tool with object) for contact,
-   and one for its net force.
+   pair (every hand link with the tool and with the object, and tool with object; a part is its
+   whole body subtree, so an articulated tool's jaw counts) for contact, and one for its net force.
 2. The physical graph, derived from the hands' MJCF body tree: bodies are nodes, parent-child
    pairs are bone edges, depth below the palm is the anatomical level; tool and object nodes are
    linked to both palms and to each other. Handed to the policy as plain arrays (`env.graph`).
-3. The reference: the task gives tool and object poses at 60 Hz and how each hand holds its part;
-   the wrists follow from the grasp offsets, and the finger angles come from closing the fingers
-   onto the part in simulation, plus a small pre-load. Every frame is checked for penetration
+   Fingers, fingertip links and joint couplings are read from the model too, so Shadow, Allegro
+   and Inspire load through the same code as ArtiMANO.
+3. The reference: the task gives tool and object poses at 60 Hz (and an articulated tool's joint
+   angles) and how each hand holds its part; for ArtiMANO the wrists follow from the grasp
+   offsets and the finger angles from closing the fingers onto the part in simulation, plus a
+   small pre-load; other hands are retargeted from that by their fingertip and wrist keypoints
+   (3c); a reference may also come from an .npz file (3b). Every frame is checked for penetration
    and the result is cached in .cache/.
 4. Stepping: all envs in MuJoCo's native threads (`mujoco.batch.Batch`), 4 substeps of 1/240 s
    per 60 Hz control step. Actions are residuals on the reference PD targets: zeros replay it.

@@ -38,7 +38,7 @@ POLICIES = ("physgraph", "nobias", "mlp")
 @dataclass
 class Args:
     task: str = field(default="spread_bread", metadata={"help": "task name (see --list-tasks) or a reference .npz (see README)"})
-    hand: str = field(default="artimano", metadata={"help": "hand model (see hands/)"})
+    hand: str = field(default="artimano", metadata={"help": "hand model: artimano, shadow, allegro or inspire (see hands/)"})
     policy: str = field(default="physgraph", metadata={"help": "physgraph | nobias | mlp"})
     preset: str = field(default="cpu", metadata={"help": "PhysGraph size preset: cpu | paper"})
     envs: int = field(default=64, metadata={"help": "number of parallel environments"})

@@ -4,10 +4,15 @@
    hand-made graph, gradients of every parameter, batch independence, the no-bias ablation,
    SDPA against explicit softmax attention, the running normaliser.
 2. env.py: the graph derived from the MJCF, contacts against MuJoCo's own contact list and
-   forces against mj_contactForce, the reference's penetration check, the zero-action replay,
-   reward and metrics on known states, determinism, bad actions, divergence.
+   forces against mj_contactForce (an articulated tool too), every task's reference against the
+   5 mm penetration check and its zero-action replay for a second, reward and metrics on known
+   states, determinism, bad actions, divergence.
 3. ppo.py: training writes its CSV and checkpoint, resume, eval, checkpoint round trip, bad
-   input exits with code 2, and a short training run that improves on its start.
+   input exits with code 2, and a short training run that beats the zero-action replay.
+4. Reference files (.npz round trip, resampling, malformed files), the task listing, zero-shot
+   evaluation across tasks of one node structure.
+5. Hands: graphs and couplings of Shadow, Allegro and Inspire, every task's scene for each, and
+   retargeted references (fingertip error, a one-second replay).
 """
 import csv
 import dataclasses

@@ -90,8 +90,9 @@ STANDOFF = 0.015  # felt distance from the board before and after the strokes (m
 STROKE_X, STROKE_AMPLITUDE, STROKE_HZ = BOARD_ORIGIN[0] - 0.035, 0.04, 0.55
 STROKE_EASE = 0.5  # s: the strokes grow in and die out over this long
 # Felt centre height: drifts down the board while stroking, the head (6 cm tall as held) staying
-# below the left fingers on the writing face (above z = 0.18) and above the foot (m).
-FELT_Z_START, FELT_Z_END = 0.13, 0.08
+# below the left fingers on the writing face (above z = 0.18) and far enough above the foot that
+# the longer fingers of a robot hand (Allegro) wrapped round the head clear it (m).
+FELT_Z_START, FELT_Z_END = 0.14, 0.10
 APPROACH = (0.2, 0.7)  # s: felt moves onto the board (touching at about 0.6 s)
 STROKES = (0.7, 5.2)  # s: strokes
 RETREAT = (5.3, 5.9)  # s: felt backs off
