@@ -62,6 +62,7 @@ ACTION_SCALE_FINGER = 0.15  # rad per unit action
 
 # Reference synthesis
 CLOSE_SPEED = 0.02  # rad per frame while closing the fingers onto a part
+PARKED = (5.0, 5.0, 5.0)  # m: where the other part waits while one hand's grasp is closed
 RELAX_FRAMES = 30  # frames of relaxing onto the surface after closing
 BACK_OFF_STEP = 0.005  # rad per back-off step onto the surface
 SURFACE_TOLERANCE = 0.0005  # m: a link this deep counts as resting on the surface
@@ -320,6 +321,10 @@ def hand_joints(model, side):
     pairs = [(int(model.eq_obj1id[e]), int(model.eq_obj2id[e]), model.eq_data[e, :2].copy()) for e in range(model.neq)
              if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT and model.joint(int(model.eq_obj1id[e])).name.startswith(side + "_")]
     follower, leader = [p[0] for p in pairs], [p[1] for p in pairs]
+    if any(np.any(model.eq_data[e, 2:5]) for e in range(model.neq) if model.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT):
+        raise ValueError(f"{side}: only linear joint couplings (polycoef c0 c1 0 0 0) are supported")
+    if not set(leader) <= set(joints):
+        raise ValueError(f"{side}: a coupled joint must follow an actuated joint")
     bodies = [model.body(b).name for b in range(model.nbody)]
     fingers = [f for f in FINGERS if f"{side}_{f}1" in bodies]
     tip_body = [max(n for n in bodies if re.fullmatch(f"{side}_{f}\\d", n)) for f in fingers]
@@ -399,7 +404,7 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     home = np.array(HAND_HOME[side])
     part_adr = _part_qpos(model, part)
     other = task.object_name if part == task.tool_name else task.tool_name
-    data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
+    data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = PARKED
     part_q = np.concatenate([home + part_pose_in_palm[:3], part_pose_in_palm[3:]])
     part_dof = model.body(part).dofadr[0]
     joint_qpos, joint_dof = tool_joint_adr(model, task) if part == task.tool_name and len(part_joints) else ([], [])
@@ -480,6 +485,7 @@ def _back_off(model, data, hj, q, part_bodies, both_ways=False):
         q = best
     data.qpos[hj.qpos[hj.finger]] = q
     hj.couple(data.qpos)
+    _place(model, data)  # data describes the returned angles
     return q
 
 
@@ -491,7 +497,7 @@ def _back_off_frames(model, task, in_palm, tool_joint, q):
     adr, (joint_qpos, _) = _part_qpos(model, task.tool_name), tool_joint_adr(model, task)
     data.qpos[adr: adr + 7] = np.concatenate([np.array(HAND_HOME["rh"]) + in_palm[:3], in_palm[3:]])
     other = _part_qpos(model, task.object_name)
-    data.qpos[other: other + 3] = (5.0, 5.0, 5.0)
+    data.qpos[other: other + 3] = PARKED
     part_bodies, hand_bodies = _subtree(model, task.tool_name), _subtree(model, "rh_palm")
     out, done = q.copy(), {}
     for t in range(len(q)):
@@ -757,7 +763,7 @@ def retarget_reference(task, hand):
         tips = home + (src["tip_pos"][0, src_rows] - src["link_pos"][0, palm]) @ src["link_mat"][0, palm]  # (K, 3)
         data.qpos[:] = model.qpos0
         other = task.object_name if part == task.tool_name else task.tool_name
-        data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = (5.0, 5.0, 5.0)
+        data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = PARKED
         data.qpos[tool_joint_adr(model, task)[0]] = src["tool_joint"][0]
         q = np.clip(np.zeros(len(hj.names)), hj.lower, hj.upper)
         q = _fit_fingertips(model, data, hj, [model.site(f"{side}_{f}_tip").id for f, _ in rows], tips, q, RETARGET_ITERATIONS)
@@ -812,6 +818,10 @@ REFERENCE_FILE_SCHEMA = {
     "object_pose": (("T", 7), "object root pose, as tool_pose"),
     "tool_joint": (("T", "J"), "joint angles of an articulated tool (rad); J = 0 for a rigid tool"),
 }
+
+
+MIN_QUAT_NORM = 1e-6  # a quaternion shorter than this has no direction
+RANGE_SLACK = 1e-3  # rad: finger angles in a file may exceed the joint range by this much
 
 
 def _shape_text(shape):
@@ -872,8 +882,11 @@ def reference_from_file(path, hand):
         f = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"cannot read reference file {path}: {e}") from None
-    with f:
-        data = {k: f[k] for k in f.files}
+    try:
+        with f:
+            data = {k: f[k] for k in f.files}
+    except ValueError as e:  # e.g. object arrays, which need pickle
+        raise ValueError(f"cannot read reference file {path}: {e}") from None
     missing = [k for k in _schema_keys() if k not in data]
     if missing:
         shape, meaning = REFERENCE_FILE_SCHEMA[missing[0].replace("rh_", "{side}_").replace("lh_", "{side}_")]
@@ -891,7 +904,11 @@ def reference_from_file(path, hand):
         shape, _ = REFERENCE_FILE_SCHEMA[key.replace("rh_", "{side}_").replace("lh_", "{side}_")]
         want = tuple(sizes.get(d, d) for d in shape)
         if key.endswith("finger_names") or key.endswith("finger_qpos"):  # F is the file's own
-            want = tuple(len(data[key.replace("qpos", "names")]) if d == "F" else w for d, w in zip(shape, want))
+            names = data[key.replace("qpos", "names")]
+            if names.ndim != 1 or names.dtype.kind != "U":
+                raise ValueError(f"{path}: key '{key.replace('qpos', 'names')}' must be a list of joint names of shape (F,), "
+                                 f"got {names.dtype} of shape {names.shape}")
+            want = tuple(len(names) if d == "F" else w for d, w in zip(shape, want))
         value = data[key]
         if value.shape != want or (value.dtype.kind not in "fiu" and key not in text and not key.endswith("names")):
             raise ValueError(f"{path}: key '{key}' has shape {value.shape} and dtype {value.dtype}; expected "
@@ -899,9 +916,16 @@ def reference_from_file(path, hand):
                              f"(T = {T} frames from tool_pose)")
         if value.dtype.kind in "fiu" and not np.isfinite(value).all():
             raise ValueError(f"{path}: key '{key}' contains NaN or infinite values")
+    for key, columns in (("rh_wrist_quat", slice(None)), ("lh_wrist_quat", slice(None)),
+                         ("tool_pose", slice(3, 7)), ("object_pose", slice(3, 7))):
+        short = np.linalg.norm(data[key][:, columns], axis=1) < MIN_QUAT_NORM
+        if short.any():
+            raise ValueError(f"{path}: key '{key}' has a zero quaternion (w x y z) at frame {int(np.argmax(short))}")
     fps = float(data["fps"])
     if not fps > 0:
         raise ValueError(f"{path}: fps must be positive, got {fps}")
+    if (T - 1) / fps * tasks.FPS < 1:
+        raise ValueError(f"{path}: {T} frames at {fps:g} Hz last less than two frames at {tasks.FPS:g} Hz")
     model = build_spec(task, hand, sensors=False).compile()
     tool_pose, object_pose = _resample_pose(data["tool_pose"], fps), _resample_pose(data["object_pose"], fps)
     ref = {"tool_pose": tool_pose, "object_pose": object_pose, "tool_joint": _resample(data["tool_joint"], fps),
@@ -912,11 +936,20 @@ def reference_from_file(path, hand):
         wrist_mat = quat_to_mat(_resample(data[f"{side}_wrist_quat"], fps, quat=True))
         ctrl[:, hj.ctrl[hj.wrist]] = _wrist_ctrl(side, _resample(data[f"{side}_wrist_pos"], fps), wrist_mat)
         names = [str(n) for n in data[f"{side}_finger_names"]]
+        actuated = [hj.names[k] for k in hj.finger]
+        for name in names:
+            if name not in actuated or names.count(name) > 1:
+                why = "appears twice" if name in actuated else f"is not an actuated finger joint of hand {hand}"
+                raise ValueError(f"{path}: {side}_finger_names: '{name}' {why}")
         q = _resample(data[f"{side}_finger_qpos"], fps)
         for k in hj.finger:
             if hj.names[k] not in names:
                 raise ValueError(f"{path}: {side}_finger_names lacks joint '{hj.names[k]}' of hand {hand}")
-            ctrl[:, hj.ctrl[k]] = q[:, names.index(hj.names[k])]
+            column = q[:, names.index(hj.names[k])]
+            if (column < hj.lower[k] - RANGE_SLACK).any() or (column > hj.upper[k] + RANGE_SLACK).any():
+                raise ValueError(f"{path}: {side}_finger_qpos of '{hj.names[k]}' leaves its range "
+                                 f"[{hj.lower[k]:.2f}, {hj.upper[k]:.2f}] rad")
+            ctrl[:, hj.ctrl[k]] = column
     ref["ctrl"] = ctrl
     try:
         return task, _reference_kinematics(model, task, ref, path)
@@ -1000,7 +1033,7 @@ class Env:
         self.part_body = np.array([m.body(task.tool_name).id, m.body(task.object_name).id])
         self.part_qpos = np.array([_part_qpos(m, n) for n in (task.tool_name, task.object_name)])
         self.part_dof = np.array([m.body(n).dofadr[0] for n in (task.tool_name, task.object_name)])
-        self.tool_joint_qpos, self.tool_joint_dof = tool_joint_adr(m, task)  # (J,) each
+        self.tool_joint_qpos = tool_joint_adr(m, task)[0]  # (J,)
         if len(task.tool_joints) > TOOL_JOINT_SLOTS:
             raise ValueError(f"{task.name}: {len(task.tool_joints)} tool joints, at most {TOOL_JOINT_SLOTS} supported")
         self.fingers = self.hjs[0].fingers  # this hand's fingers (both sides have the same)
@@ -1009,7 +1042,8 @@ class Env:
         self.tip_node = np.array([names.index(b) for hj in self.hjs for b in hj.tip_body])  # (2F,)
         level = g["node_level"][: self.num_links]
         self.proximal = level == 1
-        self.other = (level == 0) | (level == 2)
+        is_tip = np.isin(np.arange(self.num_links), self.tip_node)
+        self.other = (level == 0) | ((level == 2) & ~is_tip)  # palm and middle links (not a two-link finger's tip)
         # Contact sensors: sensor k watches nodes (pair_a[k], pair_b[k]).
         pairs = monitored_pairs(m, task)
         self.pair_a = np.array([names.index(a) for a, _ in pairs])
@@ -1297,15 +1331,17 @@ def replay_report(task, hand="artimano", num_envs=8):
     tool, obj = env.num_links, env.num_links + 1
     touching = np.zeros((T, num_envs), bool)  # tool-object contact per step, until the first reset
     part_err = np.full((T, num_envs), np.nan)
-    alive = np.ones(num_envs, bool)
+    alive, succeeded = np.ones(num_envs, bool), np.zeros(num_envs, bool)
     length, causes = np.full(num_envs, T - 1), {}
     env.reset()
     zeros = np.zeros((num_envs, env.num_actions))
     for t in range(1, T):
         obs, _, terminated, truncated, info = env.step(zeros)
-        contact = info.get("final_obs", obs)["contact"][:, tool, obj].numpy()
-        touching[t] = contact & alive
-        part_err[t] = np.where(alive, np.linalg.norm(env._xpos[:, env.part_body[0]] - env.ref_part_pose[t, 0, :3], axis=-1), np.nan)
+        final = info.get("final_obs", obs)  # the state before finished envs were reset
+        touching[t] = final["contact"][:, tool, obj].numpy() & alive
+        tool_pos = final["pos"][:, tool].numpy()
+        part_err[t] = np.where(alive, np.linalg.norm(tool_pos - env.ref_part_pose[t, 0, :3], axis=-1), np.nan)
+        succeeded |= truncated.numpy() & alive
         ended = (terminated | truncated).numpy() & alive
         for name, flags in env.fail_causes.items():
             causes[name] = causes.get(name, 0) + int((flags & ended & terminated.numpy()).sum())
@@ -1318,7 +1354,7 @@ def replay_report(task, hand="artimano", num_envs=8):
         "frames": T, "max_penetration_mm": 1000 * float(ref["max_penetration"]), "preload": ref["preload"],
         "reference_contact_s": float((ref["part_dist"] <= 0).sum() / tasks.FPS),
         "reference_first_contact_s": float(np.argmax(ref["part_dist"] <= 0) / tasks.FPS) if (ref["part_dist"] <= 0).any() else None,
-        "replay_success": float((length == T - 1).mean()), "replay_mean_length_s": float(length.mean() / tasks.FPS),
+        "replay_success": float(succeeded.mean()), "replay_mean_length_s": float(length.mean() / tasks.FPS),
         "replay_first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
         "replay_contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
         "replay_tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), T - 1)]) * 100) for s in (1, 2)],

@@ -184,6 +184,10 @@ def check_compatible(ckpt, args, env, path, other_task_ok=False):
                              f"{want['task']}: {key} differ")
     if meta["task"] != want["task"]:
         print(f"zero-shot: a policy trained on {meta['task']}, evaluated on {want['task']}")
+        variant_of = tasks.get(want["task"]).zero_shot_of if want["task"] in tasks.names() else ""
+        if variant_of != meta["task"]:
+            print(f"note: {want['task']} is not a zero-shot variant of {meta['task']} (see --list-tasks); the node "
+                  f"structure matches, the task may not")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,8 +257,8 @@ def train(args):
     if args.resume:
         run_dir = args.resume
         resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt"))
-    os.makedirs(run_dir, exist_ok=True)
     env = open_env(args.task, args.hand, num_envs=args.envs, seed=args.seed, nthread=args.physics_threads)
+    os.makedirs(run_dir, exist_ok=True)  # after the env, so that a bad reference file leaves no folder
     device = torch.device(args.device)
     policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
     value_norm = ValueNorm().to(device)

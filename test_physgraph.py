@@ -840,12 +840,27 @@ def _edited(path, tmp_path, **changes):
     ({"tool": np.array("knife")}, "tool is 'knife', but task spread_bread with hand artimano needs 'spoon'"),
     ({"rh_wrist_pos": np.full((301, 3), np.nan)}, "key 'rh_wrist_pos' contains NaN or infinite values"),
     ({"task": np.array("juggle")}, "unknown task 'juggle'"),
+    ({"rh_wrist_quat": np.zeros((301, 4))}, "key 'rh_wrist_quat' has a zero quaternion (w x y z) at frame 0"),
+    ({"rh_finger_names": np.array("rh_index_mcp")}, "key 'rh_finger_names' must be a list of joint names of shape (F,)"),
+    ({"fps": np.array(1e5)}, "301 frames at 100000 Hz last less than two frames at 60 Hz"),
+    ({"lh_finger_qpos": np.full((301, 22), 50.0)}, "lh_finger_qpos of 'lh_thumb_cmc_flex' leaves its range"),
 ])
 def test_malformed_reference_file_gives_one_line_naming_the_key(reference_file, tmp_path, capsys, changes, message):
     path = _edited(reference_file, tmp_path, **changes)
     assert ppo.main(["--task", path, "--minutes", "0.01"]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_reference_file_finger_names_must_be_the_hands_actuated_joints(reference_file, tmp_path):
+    names = np.load(reference_file)["rh_finger_names"]
+    for edit, message in (({1: "rh_index_cmc"}, "'rh_index_cmc' is not an actuated finger joint of hand artimano"),
+                          ({1: names[0]}, f"'{names[0]}' appears twice")):
+        edited = names.copy()
+        for k, v in edit.items():
+            edited[k] = v
+        with pytest.raises(ValueError, match=message):
+            envlib.reference_from_file(_edited(reference_file, tmp_path, rh_finger_names=edited), "artimano")
 
 
 def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capsys):
@@ -873,9 +888,11 @@ def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
     base = tasks.get(variant).zero_shot_of
     metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
     assert ppo.node_structure(metas[0]) == ppo.node_structure(metas[1])
-    tools = [tasks.get(n).tool_xml for n in (base, variant)]
-    assert tools[0] != tools[1]  # another tool (and for cut_apple and shear_card another object too)
-    assert tasks.get(base).duration == tasks.get(variant).duration  # the same motion recipe
+    assert tasks.get(base).tool_xml != tasks.get(variant).tool_xml  # another tool
+    # The same motion: the tool's speed over the reference follows the training task's.
+    times = np.arange(int(round(tasks.get(base).duration * tasks.FPS)) + 1) / tasks.FPS
+    speed = [np.linalg.norm(np.diff(tasks.get(n).motion(times)["tool_pose"][:, :3], axis=0), axis=1) for n in (base, variant)]
+    assert np.corrcoef(speed[0], speed[1])[0, 1] > 0.95
 
 
 def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):

@@ -12,7 +12,7 @@ The scissors (in their own frame, origin at the pivot, blades along +y, hinge ax
 The sheet lies flat in the air, its near edge facing the scissors; the left palm presses on its
 far half from above and the left fingers hook round its +x edge.
 
-Motion (6 s): the lower blade is under the sheet's near edge from the start (the blade's top
+Motion (5.85 s): the lower blade is under the sheet's near edge from the start (the blade's top
 edge presses 0.3 mm into the sheet's underside), and three snips follow: the blades close until
 the upper blade presses on the sheet (rigid bodies: the paper is pinched, not cut), open again,
 and the scissors move 1.5 cm along the edge (x) while open. The hinge angle is part of the
