@@ -741,13 +741,17 @@ def _tip_rows(hj, side):
 
 
 def retarget_reference(task, hand):
-    """A task's reference for `hand`, from its ArtiMANO reference: the wrist keeps ArtiMANO's palm
-    pose (so the part keeps its pose in the palm, moved out along the palm normal where this
-    hand's palm is thicker), damped least squares with MuJoCo Jacobians fits the finger joints so
-    that the fingertips reach ArtiMANO's, and from that fit the grasp is closed in simulation onto
-    the part's surface, with a pre-load, as for ArtiMANO. The grasps are rigid in the palm (or
-    follow the tool's joint), so one fit per hand serves every frame; the fingertip error against
-    ArtiMANO's is printed over all frames."""
+    """A task's reference for `hand`, from its ArtiMANO reference:
+    1. the wrist keeps ArtiMANO's palm pose, so the part keeps its pose in the palm;
+    2. damped least squares with MuJoCo Jacobians fits the finger joints so that the fingertips
+       reach ArtiMANO's (at frame 0: the grasps are rigid in the palm or follow the tool's joint,
+       so one fit per hand serves every frame);
+    3. from that fit the grasp is closed in simulation onto the part's surface; where a link
+       cannot leave the part (a thicker palm, a thumb base under it) the part moves out along
+       the palm normal and the grasp is closed again;
+    4. the pre-load, as for ArtiMANO, and at frames where a (longer) finger runs into a part,
+       that hand's fingers are moved out of it.
+    The fingertip error against ArtiMANO's, over all frames, is printed and kept in the reference."""
     src = load_reference(task, SOURCE_HAND)
     src_links = hand_link_names(build_spec(task, SOURCE_HAND, sensors=False).compile())
     model = build_spec(task, hand, sensors=False).compile()
