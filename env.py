@@ -400,12 +400,7 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     if clear_start:  # a retargeting fit sets abduction and rotation; closing only flexes
         flexion = np.array([n.endswith(FLEXION_SUFFIXES) for n in finger_names])
         target = np.where(flexion, target, start)
-    # Part at its grasp offset from the palm at the wrist's home pose; other part out of the way.
-    home = np.array(HAND_HOME[side])
-    part_adr = _part_qpos(model, part)
-    other = task.object_name if part == task.tool_name else task.tool_name
-    data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = PARKED
-    part_q = np.concatenate([home + part_pose_in_palm[:3], part_pose_in_palm[3:]])
+    part_adr, part_q = _part_qpos(model, part), _home_scene(model, data, task, side, part, part_pose_in_palm)
     part_dof = model.body(part).dofadr[0]
     joint_qpos, joint_dof = tool_joint_adr(model, task) if part == task.tool_name and len(part_joints) else ([], [])
 
@@ -454,6 +449,16 @@ def close_grasp(model, side, part, part_pose_in_palm, task, part_joints=(), star
     return q, touched & flexion, finger_names
 
 
+def _home_scene(model, data, task, side, part, in_palm):
+    """The grasp scene at the wrist's home pose: `part` at its pose in the palm, the other part
+    parked out of the way; returns the part's qpos (7,), to pin it."""
+    other = task.object_name if part == task.tool_name else task.tool_name
+    data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = PARKED
+    part_q = np.concatenate([np.array(HAND_HOME[side]) + in_palm[:3], in_palm[3:]])
+    data.qpos[_part_qpos(model, part): _part_qpos(model, part) + 7] = part_q
+    return part_q
+
+
 def _back_off(model, data, hj, q, part_bodies, both_ways=False):
     """Open the finger joints q, distal first, until each link rests on the part's surface (soft
     contacts under load sink in by millimetres; the reference should start from the surface).
@@ -494,10 +499,8 @@ def _back_off_frames(model, task, in_palm, tool_joint, q):
     frame's joint angles (grips closed at neighbouring angles can overlap the part in between)."""
     data = mujoco.MjData(model)
     hj = hand_joints(model, "rh")
-    adr, (joint_qpos, _) = _part_qpos(model, task.tool_name), tool_joint_adr(model, task)
-    data.qpos[adr: adr + 7] = np.concatenate([np.array(HAND_HOME["rh"]) + in_palm[:3], in_palm[3:]])
-    other = _part_qpos(model, task.object_name)
-    data.qpos[other: other + 3] = PARKED
+    joint_qpos = tool_joint_adr(model, task)[0]
+    _home_scene(model, data, task, "rh", task.tool_name, in_palm)
     part_bodies, hand_bodies = _subtree(model, task.tool_name), _subtree(model, "rh_palm")
     out, done = q.copy(), {}
     for t in range(len(q)):
@@ -766,19 +769,18 @@ def retarget_reference(task, hand):
         palm = src_links.index(f"{side}_palm")
         tips = home + (src["tip_pos"][0, src_rows] - src["link_pos"][0, palm]) @ src["link_mat"][0, palm]  # (K, 3)
         data.qpos[:] = model.qpos0
-        other = task.object_name if part == task.tool_name else task.tool_name
-        data.qpos[_part_qpos(model, other): _part_qpos(model, other) + 3] = PARKED
+        _home_scene(model, data, task, side, part, in_palm)
         data.qpos[tool_joint_adr(model, task)[0]] = src["tool_joint"][0]
         q = np.clip(np.zeros(len(hj.names)), hj.lower, hj.upper)
         q = _fit_fingertips(model, data, hj, [model.site(f"{side}_{f}_tip").id for f, _ in rows], tips, q, RETARGET_ITERATIONS)
         # A palm thicker than ArtiMANO's, or a link that cannot leave the part (a thumb base under
         # the palm): move the part out along the palm normal (-z) until the closed grasp fits.
-        adr, hand_bodies = _part_qpos(model, part), _subtree(model, f"{side}_palm")
+        hand_bodies = _subtree(model, f"{side}_palm")
         joints = np.r_[task.grasp_at[0], src["tool_joint"][0, 1:]] if (part == task.tool_name and task.grasp_at) else src["tool_joint"][0]
         for _ in range(RETARGET_CLEARANCE_TRIES):
             closed = close_grasp(model, side, part, in_palm, task, joints if part == task.tool_name else (),
                                  start=q[hj.finger], clear_start=True)[0]
-            data.qpos[adr: adr + 7] = np.concatenate([home + in_palm[:3], in_palm[3:]])
+            _home_scene(model, data, task, side, part, in_palm)
             data.qpos[hj.qpos[hj.finger]] = closed
             hj.couple(data.qpos)
             _place(model, data)
