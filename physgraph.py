@@ -259,17 +259,21 @@ class CompositeBias(nn.Module):
         self.alpha_serial = nn.Parameter(torch.tensor(cfg.prior_init))
         self.alpha_synergy = nn.Parameter(torch.tensor(cfg.prior_init))
 
+    def anatomical_coefficients(self):
+        """Per-head weights (H,) of the serial and the synergy mask: lambda_anat[h] * alpha for the
+        specialised heads, 0 for the others."""
+        H, zeros = self.n_heads, self.lambda_anatomical.new_zeros
+        serial = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial, zeros(H - self.n_serial)])
+        synergy = torch.cat([zeros(self.n_serial), self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
+                             zeros(H - self.n_serial - self.n_synergy)])
+        return serial, synergy
+
     def static_bias(self):
         """Spatial + static edge + anatomical + [POL] terms, (1, H, T+1, T+1)."""
         g, H = self.graph, self.n_heads
         spatial = self.spatial_table[:, g.hop_distance]                     # (H, N, N)
         edge = self.edge_table[:, g.edge_type]                              # (H, N, N)
-        zeros = self.lambda_anatomical.new_zeros
-        serial_coef = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial,
-                                 zeros(H - self.n_serial)])                 # (H,)
-        synergy_coef = torch.cat([zeros(self.n_serial),
-                                  self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
-                                  zeros(H - self.n_serial - self.n_synergy)])
+        serial_coef, synergy_coef = self.anatomical_coefficients()         # (H,) each
         node_bias = (self.lambda_spatial * spatial + self.lambda_edge * edge
                      + serial_coef[:, None, None] * g.serial_mask
                      + synergy_coef[:, None, None] * g.synergy_mask)       # (H, N, N)
@@ -307,6 +311,27 @@ class CompositeBias(nn.Module):
     def forward(self, contact, pos):
         """contact (B, N, N) bool, pos (B, N, 3) metres -> bias (B, H, T+1, T+1)."""
         return self.parts(contact, pos).full()
+
+    @torch.no_grad()
+    def terms(self, contact, pos):
+        """The bias split into the paper's four terms plus the [POL] scalar, each (B, H, T', T'),
+        summing to forward(contact, pos): for inspection (reports, tests), not for training."""
+        g, H = self.graph, self.n_heads
+        B = pos.shape[0]
+        def lifted(node_bias):                                               # (H, N, N) -> (1, H, T', T')
+            return g.lift(F.pad(node_bias, (0, 1, 0, 1))).unsqueeze(0)
+        channels, coef = self.sample_channels(contact, pos)                  # (B, 3, T', T'), (H, 3)
+        per_sample = coef[None, :, :, None, None] * channels[:, None]        # (B, H, 3, T', T')
+        serial, synergy = self.anatomical_coefficients()
+        anatomical = serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask
+        static_edge = lifted(self.lambda_edge * self.edge_table[:, g.edge_type])
+        pol = g.lift(self.pol_bias[:, None, None] * g.pol_mask).unsqueeze(0)
+        out = {'spatial': lifted(self.lambda_spatial * self.spatial_table[:, g.hop_distance]),
+               'edge': static_edge + per_sample[:, :, 0] + per_sample[:, :, 1],
+               'geometric': per_sample[:, :, 2],
+               'anatomical': lifted(anatomical),
+               'pol': pol}
+        return {k: v.expand(B, H, -1, -1) for k, v in out.items()}
 
 
 class BiasParts(NamedTuple):

@@ -27,6 +27,7 @@ the zero-action replay, from perturbed frame 0 and from random start frames.
 import argparse
 import csv
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -404,22 +405,54 @@ def evaluate(policy, args, episodes, random_start, seed=1234, sample=False):
     return {**{k: float(v[done].mean()) for k, v in metrics.items()}, "return": float(episode_return[done].mean())}
 
 
-def evaluation_table(policy, args, label):
+EVALUATION_ROWS = (  # (actions, policy, sample): the policy beside its floors
+    ("mean", "policy", False), ("mean", "replay", False), ("sampled", "policy", True), ("sampled", "replay", True))
+EVALUATION_STARTS = (("frame0", False), ("random", True))   # (start, random_start); frame 0 is perturbed
+
+
+def evaluation_rows(policy, args):
     """The policy with mean and with sampled actions, beside the zero-action replay with and
     without the same action noise (noise alone can steady a grasp: the fair floor for sampled
-    actions is the noisy replay)."""
+    actions is the noisy replay), from perturbed frame 0 and from random start frames.
+    Returns a list of dicts: actions, policy ('policy' | 'replay'), start, and evaluate()'s metrics."""
     policy = policy.to(torch.device(args.device)).eval()
     replay = ReplayPolicy(policy.log_std).to(torch.device(args.device))
+    rows = []
+    for actions, who, sample in EVALUATION_ROWS:
+        for start, random_start in EVALUATION_STARTS:
+            m = evaluate(policy if who == "policy" else replay, args, args.eval_episodes, random_start, sample=sample)
+            rows.append({"actions": actions, "policy": who, "start": start, **m})
+    return rows
+
+
+def evaluation_markdown(rows, label):
+    """evaluation_rows() as the Markdown table that training prints at its end."""
+    names = {("mean", "policy"): f"{label}, mean", ("mean", "replay"): "zero-action replay",
+             ("sampled", "policy"): f"{label}, sampled", ("sampled", "replay"): "replay + the same noise"}
+    starts = {"frame0": "frame 0 (perturbed)", "random": "random"}
     lines = ["| actions | start | SR | E_t (cm) | E_r (deg) | E_j (cm) | E_ft (cm) |",
              "|---|---|---|---|---|---|---|"]
-    rows = ((f"{label}, mean", policy, False), ("zero-action replay", replay, False),
-            (f"{label}, sampled", policy, True), ("replay + the same noise", replay, True))
-    for name, pol, sample in rows:
-        for start, random_start in (("frame 0 (perturbed)", False), ("random", True)):
-            m = evaluate(pol, args, args.eval_episodes, random_start, sample=sample)
-            lines.append(f"| {name} | {start} | {m['success']:.2f} | {m['E_t']:.2f} | {m['E_r']:.1f} | "
-                         f"{m['E_j']:.2f} | {m['E_ft']:.2f} |")
+    for r in rows:
+        lines.append(f"| {names[r['actions'], r['policy']]} | {starts[r['start']]} | {r['success']:.2f} | "
+                     f"{r['E_t']:.2f} | {r['E_r']:.1f} | {r['E_j']:.2f} | {r['E_ft']:.2f} |")
     return "\n".join(lines)
+
+
+def evaluation_table(policy, args, label, run_dir=None):
+    """Evaluate, return the Markdown table; with run_dir also write evaluation.json and .md there."""
+    rows = evaluation_rows(policy, args)
+    table = evaluation_markdown(rows, label)
+    if run_dir:
+        meta = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "seed", "eval_episodes")}
+        write_atomic(os.path.join(run_dir, "evaluation.json"), json.dumps({**meta, "rows": rows}, indent=1))
+        write_atomic(os.path.join(run_dir, "evaluation.md"), table + "\n")
+    return table
+
+
+def write_atomic(path, text):
+    with open(path + ".tmp", "w") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -697,7 +730,7 @@ def train(args):
         return {"checkpoint": None, "policy": policy, "state": state}
     log_line(f"trained {state['env_steps']} env steps in {state['seconds'] / 60:.1f} min; checkpoint {ckpt_path}")
     if comm.main and not args.no_eval:
-        print(evaluation_table(policy.eval(), dataclasses.replace(args, device=str(device)), args.policy), flush=True)
+        print(evaluation_table(policy.eval(), dataclasses.replace(args, device=str(device)), args.policy, run_dir), flush=True)
     if comm.world > 1:
         dist.barrier()                                 # the other ranks wait for rank 0's table
     return {"checkpoint": ckpt_path, "policy": policy, "state": state}
