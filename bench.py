@@ -5,6 +5,7 @@ noisy shared machine; each is the median of several repeats, with its spread.
     python bench.py params    # PhysGraph (paper preset) vs ManipTrans parameter counts
     python bench.py policy    # forward+backward samples/s of PhysGraph, no-bias and MLP
     python bench.py train     # the training loop vs Env.step alone, and where an iteration's time goes
+    python bench.py bias runs/spread_bread_physgraph/checkpoint.pt   # do the biases act? (vs init)
     python bench.py all
 """
 import argparse
@@ -208,9 +209,125 @@ def bench_train(policy_name, preset="cpu", iterations=3, task="spread_bread", re
         print(f"iteration_{key}_s_{label}: {statistics.median(values):.3f}")
 
 
+# ---------------------------------------------------------------------------------------------
+# Do the biases act? Measured on a policy over the observations of its own rollout
+
+SENSITIVITY_SHIFT_M = 0.01   # node positions moved by 1 cm (random direction per node and sample)
+
+
+@torch.no_grad()
+def collect_observations(policy, args, envs=16, steps=96, every=8, seed=0):
+    """Observations of a mean-action rollout of `policy` on args' task from random start frames,
+    one batch every `every` steps: dict of (envs * steps // every, ...) tensors."""
+    env = ppo.open_env(args.task, args.hand, args.reference, num_envs=envs, seed=seed, random_start=True)
+    obs, kept = env.reset(), []
+    for k in range(steps):
+        if k % every == 0:
+            kept.append({key: v.clone() for key, v in obs.items()})
+        obs = env.step(policy(obs)[0].clamp(-1, 1))[0]
+    return {key: torch.cat([o[key] for o in kept]) for key in kept[0]}
+
+
+def _token_mask(graph, node_mask):
+    """(N, N) node-pair mask -> (T', T') token-pair mask, 0 on the [POL] row and column."""
+    return graph.lift(torch.nn.functional.pad(node_mask.float(), (0, 1, 0, 1)))
+
+
+def head_groups(cfg):
+    """Head indices of the serial, synergy and global groups."""
+    serial, synergy = cfg.n_serial_heads, cfg.n_synergy_heads
+    return {"serial": list(range(serial)), "synergy": list(range(serial, serial + synergy)),
+            "global": list(range(serial + synergy, cfg.n_heads))}
+
+
+@torch.no_grad()
+def attention_statistics(policy, obs, layer=-1):
+    """Where a layer's heads put their attention, over the token rows (not [POL]'s): the share of
+    each row's mass on pairs with hop distance <= 1 (serial pairs), on synergy pairs (same level,
+    same hand, other finger, or self) and, over rows with a contact, on the pairs in contact;
+    each beside the share a uniform head would give the same rows. Means over heads of a group."""
+    g = policy.graph
+    attention = policy(obs, return_attention=True)[3]["attention"][layer][:, :, 1:]   # (B, H, T, T')
+    B, H, T, Tp = attention.shape
+    pairs = {"serial_pairs": _token_mask(g, g.serial_mask)[1:], "synergy_pairs": _token_mask(g, g.synergy_mask)[1:]}
+    contact = g.lift_contact(obs["contact"])[:, 1:]                        # (B, T, T')
+    out = {}
+    for group, heads in head_groups(policy.cfg).items():
+        if not heads:
+            continue
+        a = attention[:, heads]                                            # (B, h, T, T')
+        for name, mask in pairs.items():
+            out[f"{group}_on_{name}"] = (a * mask).sum(-1).mean().item()
+            out[f"{group}_on_{name}_uniform"] = (mask.sum(-1) / Tp).mean().item()
+        rows = contact.sum(-1) > 0                                         # (B, T) rows with a contact
+        if rows.any():
+            on_contact = (a * contact[:, None]).sum(-1)                    # (B, h, T)
+            out[f"{group}_on_contact"] = on_contact.permute(0, 2, 1)[rows].mean().item()
+            out[f"{group}_on_contact_uniform"] = (contact.sum(-1)[rows] / Tp).mean().item()
+    return out
+
+
+@torch.no_grad()
+def action_sensitivity(policy, obs, seed=0):
+    """Mean |change of the mean action| when the bias inputs change, relative to the mean |action|:
+    every contact removed, every pair set in contact, every node moved 1 cm; and, for scale, the
+    tokens swapped with another sample's (contacts and positions kept)."""
+    base = policy(obs)[0]                                                  # (B, A)
+    scale = base.abs().mean().item()
+    generator = torch.Generator().manual_seed(seed)
+    direction = torch.randn(obs["pos"].shape, generator=generator)
+    direction = direction / direction.norm(dim=-1, keepdim=True)           # (B, N, 3) unit vectors
+    N = obs["contact"].shape[-1]
+    changed = {
+        "no_contacts": {**obs, "contact": torch.zeros_like(obs["contact"])},
+        "all_contacts": {**obs, "contact": ~torch.eye(N, dtype=torch.bool).expand_as(obs["contact"])},
+        "positions_1cm": {**obs, "pos": obs["pos"] + SENSITIVITY_SHIFT_M * direction},
+        "tokens_swapped": {**obs, "tokens": obs["tokens"].roll(1, 0)},
+    }
+    out = {"mean_abs_action": scale}
+    for name, o in changed.items():
+        out[f"sensitivity_{name}"] = (policy(o)[0] - base).abs().mean().item() / scale
+    return out
+
+
+def bias_parameters(policy):
+    """The trained value of every scalar bias parameter and the range of each table."""
+    b = policy.bias
+    out = {"lambda_spatial": b.lambda_spatial.item(), "lambda_edge": b.lambda_edge.item(),
+           "lambda_geometric": b.lambda_geometric.item(), "alpha_serial": b.alpha_serial.item(),
+           "alpha_synergy": b.alpha_synergy.item(), "sigma_m": b.log_sigma.exp().item()}
+    for name in ("lambda_anatomical", "geometric_weight", "spatial_table", "edge_table", "pol_bias"):
+        value = getattr(b, name)
+        out[f"{name}_min"], out[f"{name}_max"] = value.min().item(), value.max().item()
+    contact_minus_none = b.edge_table[:, physgraph.EDGE_CONTACT] - b.edge_table[:, physgraph.EDGE_NONE]
+    out["edge_contact_minus_none_mean"] = contact_minus_none.mean().item()
+    return out
+
+
+def bench_bias(checkpoint, envs=16, steps=96):
+    """The three measurements of a checkpoint's policy and, beside them, of a fresh policy with the
+    same seed and config (the initialisation), both over the trained policy's rollout."""
+    trained, args, e = ppo.load_for_eval(checkpoint, ppo.Args())
+    if args.policy == "mlp":
+        raise SystemExit("error: the MLP has no bias or attention to measure")
+    torch.manual_seed(args.seed)
+    fresh = ppo.make_policy(args.policy, e, args.preset).eval()
+    fresh.token_norm.load_state_dict(trained.token_norm.state_dict())    # same input statistics
+    obs = collect_observations(trained, args, envs, steps)
+    print(f"bias_checkpoint: {checkpoint}")
+    print(f"bias_samples: {len(obs['tokens'])}")
+    for label, policy in (("init", fresh), ("trained", trained)):
+        measured = {**action_sensitivity(policy, obs), **attention_statistics(policy, obs)}
+        if policy.bias is not None:
+            measured.update(bias_parameters(policy))
+        for key, value in measured.items():
+            print(f"{label}_{key}: {value:.4g}")
+
+
 def main():
     parser = argparse.ArgumentParser(description="PhysGraph benchmarks")
-    parser.add_argument("what", choices=["env", "params", "policy", "train", "all"])
+    parser.add_argument("what", choices=["env", "params", "policy", "train", "bias", "all"])
+    parser.add_argument("checkpoint", nargs="?", help="checkpoint for `bias`")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--preset", default="cpu", help="PhysGraph preset for `policy`")
     parser.add_argument("--reference", default=ppo.Args.reference, help="reference recipe for `env` and `train`")
@@ -225,6 +342,10 @@ def main():
     if args.what in ("train", "all"):
         for name, preset in (("physgraph", "cpu"), ("nobias", "cpu"), ("mlp", "cpu"), ("physgraph", "paper")):
             bench_train(name, preset, reference=args.reference)
+    if args.what == "bias":
+        if not args.checkpoint:
+            parser.error("bias needs a checkpoint: python bench.py bias runs/RUN/checkpoint.pt")
+        bench_bias(args.checkpoint)
 
 
 if __name__ == "__main__":

@@ -68,11 +68,17 @@ class PhysGraphConfig:
     value_hidden: tuple = (512, 256)          # hidden widths of the value MLP on [POL] (size not in the paper)
     d_max: int = 5                            # hop distances are clipped here (d_max + 1 table entries)
     d0: int = 2                               # geometric term only for pairs with hop distance > d0
-    sigma_init: float = 0.1                   # initial RBF bandwidth sigma (metres)
     n_serial_heads: int = 2                   # heads 0 .. n_serial-1 get the serial bonus
     n_synergy_heads: int = 2                  # the next n_synergy heads get the synergy bonus; rest: global
-    prior_init: float = 0.1                   # initial alpha_ser, alpha_syn, w_geo (non-zero: they train)
+    # initial priors (README "Biases that act"): large enough to shape attention from the first forward
+    serial_prior: float = 3.0                 # initial alpha_ser
+    synergy_prior: float = 3.0                # initial alpha_syn
+    contact_prior: float = 2.0                # initial b_edge[:, contact] above the other edge types
+    geometric_prior: float = 1.0              # initial w_geo of every head
+    sigma_init: float = 0.05                  # initial RBF bandwidth sigma (metres)
+    spatial_decay: float = 0.3                # initial b_sp[h, d] = -spatial_decay * d (+ N(0, 0.02))
     use_bias: bool = True                     # False: no-bias ablation (no bias module, no contact/pos)
+    block_init_std: float = 0.02              # std of the transformer layers' initial weights (nanoGPT: 0.02)
     bf16: bool = False                        # tokenizer + transformer matmuls in bf16 on the CPU (autocast)
     log_std_init: float = -3.0                # initial state-independent log std of the actions (ppo's default)
 
@@ -246,18 +252,22 @@ class CompositeBias(nn.Module):
         assert n_special <= H, 'serial + synergy heads must fit in n_heads'
         self.graph = graph
         self.n_heads, self.n_serial, self.n_synergy = H, cfg.n_serial_heads, cfg.n_synergy_heads
-        self.spatial_table = nn.Parameter(torch.randn(H, cfg.d_max + 1) * TABLE_INIT_STD)   # b_sp
-        self.edge_table = nn.Parameter(torch.randn(H, NUM_EDGE_TYPES) * TABLE_INIT_STD)     # b_edge
+        hops = torch.arange(cfg.d_max + 1, dtype=torch.float32)
+        self.spatial_table = nn.Parameter(-cfg.spatial_decay * hops
+                                          + torch.randn(H, cfg.d_max + 1) * TABLE_INIT_STD)  # b_sp
+        edge_prior = torch.zeros(NUM_EDGE_TYPES)
+        edge_prior[EDGE_CONTACT] = cfg.contact_prior
+        self.edge_table = nn.Parameter(edge_prior + torch.randn(H, NUM_EDGE_TYPES) * TABLE_INIT_STD)  # b_edge
         self.pol_bias = nn.Parameter(torch.randn(H) * TABLE_INIT_STD)                       # [POL] row/col
-        self.geometric_weight = nn.Parameter(torch.full((H,), cfg.prior_init))              # w_geo
+        self.geometric_weight = nn.Parameter(torch.full((H,), cfg.geometric_prior))         # w_geo
         self.log_sigma = nn.Parameter(torch.tensor(math.log(cfg.sigma_init)))               # sigma > 0
         self.lambda_spatial = nn.Parameter(torch.tensor(1.0))
         self.lambda_edge = nn.Parameter(torch.tensor(1.0))
         self.lambda_geometric = nn.Parameter(torch.tensor(1.0))
         # only specialised heads have a lambda_anat: a global head's would never get a gradient
         self.lambda_anatomical = nn.Parameter(torch.ones(n_special))
-        self.alpha_serial = nn.Parameter(torch.tensor(cfg.prior_init))
-        self.alpha_synergy = nn.Parameter(torch.tensor(cfg.prior_init))
+        self.alpha_serial = nn.Parameter(torch.tensor(cfg.serial_prior))
+        self.alpha_synergy = nn.Parameter(torch.tensor(cfg.synergy_prior))
 
     def anatomical_coefficients(self):
         """Per-head weights (H,) of the serial and the synergy mask: lambda_anat[h] * alpha for the
@@ -542,11 +552,11 @@ class PhysGraphPolicy(nn.Module):
         # normal(0.02), its residual projections scaled down by depth
         for m in self.blocks.modules():
             if isinstance(m, nn.Linear):
-                nn.init.normal_(m.weight, std=TABLE_INIT_STD)
+                nn.init.normal_(m.weight, std=self.cfg.block_init_std)
                 nn.init.zeros_(m.bias)
         for block in self.blocks:
             for proj in (block.attention.proj, block.ffn[-1]):
-                nn.init.normal_(proj.weight, std=TABLE_INIT_STD / math.sqrt(2 * self.cfg.n_layers))
+                nn.init.normal_(proj.weight, std=self.cfg.block_init_std / math.sqrt(2 * self.cfg.n_layers))
 
     @torch.no_grad()
     def update_normalizer(self, obs, all_reduce=None):

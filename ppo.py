@@ -68,6 +68,7 @@ class Args:
     minibatch: int = field(default=512, metadata={"help": "samples per gradient step (at most envs x horizon)"})
     lr: float = field(default=5e-4, metadata={"help": "initial learning rate (adapted by KL)"})
     lr_max: float = field(default=1e-3, metadata={"help": "ceiling of the KL-adapted learning rate, annealed to 2 % of itself over the budget"})
+    bias_lr_scale: float = field(default=1.0, metadata={"help": "learning rate of the PhysGraph bias parameters, relative to the rest"})
     kl_target: float = field(default=0.002, metadata={"help": "KL per action dimension per epoch that the learning rate aims at"})
     log_std_init: float = field(default=-3.0, metadata={"help": "initial log std of the Gaussian policy (all policies)"})
     gamma: float = field(default=0.99, metadata={"help": "discount"})
@@ -120,6 +121,7 @@ FLAG_RANGES = {
     "minibatch": (2, None, "a number of samples"),
     "lr": (0.0, None, "a learning rate"),
     "lr_max": (0.0, None, "a learning rate"),
+    "bias_lr_scale": (0.0, None, "a learning-rate factor"),
     "kl_target": (1e-12, None, "a KL"),
     "log_std_init": (-20.0, 2.0, "a log std"),
     "gamma": (0.0, 1.0, "a discount"),
@@ -186,7 +188,12 @@ def make_learner(args, env):
     """The policy of args, its value normaliser and its optimiser, on args.device."""
     device = torch.device(args.device)
     policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
-    return policy, ValueNorm().to(device), torch.optim.Adam(policy.parameters(), lr=args.lr, eps=1e-5)
+    bias = list(policy.bias.parameters()) if getattr(policy, "bias", None) is not None else []
+    others = [p for p in policy.parameters() if all(p is not b for b in bias)]
+    groups = [{"params": others, "lr_scale": 1.0}] + ([{"params": bias, "lr_scale": args.bias_lr_scale}] if bias else [])
+    optimizer = torch.optim.Adam(groups, lr=args.lr, eps=1e-5)
+    set_lr(optimizer, {}, args.lr)
+    return policy, ValueNorm().to(device), optimizer
 
 
 class ValueNorm(physgraph.RunningNorm):
@@ -576,8 +583,8 @@ def rollout_advantages(policy, value_norm, rollout, obs, args):
 
 def set_lr(optimizer, state, lr):
     state["lr"] = lr
-    for group in optimizer.param_groups:
-        group["lr"] = lr
+    for group in optimizer.param_groups:   # the bias parameters' group at lr_scale times the rest
+        group["lr"] = lr * group["lr_scale"]
 
 
 def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state, comm=SINGLE):

@@ -34,6 +34,7 @@ import numpy as np
 import pytest
 import torch
 
+import bench
 import env as envlib
 import hands
 import physgraph as pg
@@ -452,6 +453,67 @@ def test_synergy_stays_within_one_hand():
     want[1, 2] = want[2, 1] = want[4, 5] = want[5, 4] = 1      # thumb1-index1 within each hand only
     assert torch.equal(g.synergy_mask, want)
     assert g.hop_distance[1, 5] == 4                            # rh_thumb1 - rh_palm - tool - lh_palm - lh_index1
+
+
+def test_priors_shape_attention_from_the_first_forward(policy):
+    """At initialisation (Q K^T ~ 0) the serial heads put most of their mass on hop <= 1 pairs,
+    the synergy heads on synergy pairs, and a contact draws every head's attention to its pair."""
+    obs = make_obs(2, contacts=[(1, THUMB3, TOOL)])
+    policy.update_normalizer(obs)
+    attention = policy(obs, return_attention=True)[3]['attention'][0]             # (B, H, T', T')
+    g = policy.graph
+    serial = g.lift(torch.nn.functional.pad(g.serial_mask, (0, 1, 0, 1)))[1:]     # (T, T'), token rows
+    synergy = g.lift(torch.nn.functional.pad(g.synergy_mask, (0, 1, 0, 1)))[1:]
+    n_ser, n_syn = CFG.n_serial_heads, CFG.n_synergy_heads
+    share = lambda heads, mask: (attention[:, heads, 1:] * mask).sum(-1).mean().item()
+    uniform = lambda mask: (mask.sum(-1) / (T + 1)).mean().item()
+    assert share(slice(0, n_ser), serial) > uniform(serial) + 0.3
+    assert share(slice(n_ser, n_ser + n_syn), synergy) > uniform(synergy) + 0.3
+    u, v = token_of(THUMB3), token_of(TOOL)
+    with_contact, without = attention[1, :, u, v], attention[0, :, u, v]            # (H,) each
+    assert (with_contact > 3 * without).all(), 'a contact should draw attention to its pair'
+    assert (with_contact[n_ser + n_syn:] > 1 / (T + 1)).all(), 'a global head should attend to a contact above uniform'
+
+
+def test_bias_terms_sum_to_the_bias(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
+    terms = policy.bias.terms(obs['contact'], obs['pos'])
+    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
+    torch.testing.assert_close(sum(terms.values()), policy.bias(obs['contact'], obs['pos']))
+    assert (terms['geometric'][:, :, token_of(THUMB1), token_of(THUMB2)] == 0).all()   # hop 1 <= d0: gated
+
+
+def test_bias_parameters_have_their_own_learning_rate():
+    e = envlib.Env("spread_bread", "artimano", num_envs=1)
+    args = ppo.Args(bias_lr_scale=10.0, lr=1e-4)
+    policy, _, optimizer = ppo.make_learner(args, e)
+    bias_group, rest = optimizer.param_groups[1], optimizer.param_groups[0]
+    assert {id(p) for p in bias_group["params"]} == {id(p) for p in policy.bias.parameters()}
+    assert len(rest["params"]) + len(bias_group["params"]) == len(list(policy.parameters()))
+    ppo.set_lr(optimizer, {}, 3e-4)
+    assert rest["lr"] == 3e-4 and bias_group["lr"] == pytest.approx(3e-3)
+    mlp_opt = ppo.make_learner(dataclasses.replace(args, policy="mlp"), e)[2]
+    assert len(mlp_opt.param_groups) == 1
+
+
+def test_bias_measurements_see_what_the_bias_sees():
+    """bench.py bias: contacts and positions move the full policy's actions and never the no-bias
+    policy's; a uniform-attention baseline is what it says."""
+    torch.manual_seed(0)
+    full = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+    for model in (full, no_bias):
+        model.update_normalizer(obs)
+    s_full, s_none = bench.action_sensitivity(full, obs), bench.action_sensitivity(no_bias, obs)
+    for key in ("no_contacts", "all_contacts", "positions_1cm"):
+        assert s_full[f"sensitivity_{key}"] > 0 and s_none[f"sensitivity_{key}"] == 0
+    assert s_none["sensitivity_tokens_swapped"] > 0
+    stats = bench.attention_statistics(full, obs)
+    serial = full.graph.lift(torch.nn.functional.pad(full.graph.serial_mask, (0, 1, 0, 1)))[1:]
+    assert stats["serial_on_serial_pairs_uniform"] == pytest.approx((serial.sum(-1) / (T + 1)).mean().item())
+    assert stats["serial_on_serial_pairs"] > stats["serial_on_serial_pairs_uniform"]
 
 
 # ==============================================================================================
