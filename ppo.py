@@ -4,6 +4,7 @@
     python ppo.py --eval runs/spread_bread_physgraph/checkpoint.pt
     python ppo.py --resume runs/spread_bread_physgraph          # continue an interrupted run
     python ppo.py --play runs/spread_bread_physgraph/checkpoint.pt
+    python ppo.py --report runs/spread_bread_physgraph          # runs/.../report.html (also after training)
     python ppo.py --list-tasks                                  # tasks, tools, objects, zero-shot pairs
     python ppo.py --eval runs/cut_bread_physgraph/checkpoint.pt --task cut_apple   # zero-shot
     python ppo.py --task my_reference.npz                       # train on a reference file (README)
@@ -22,7 +23,8 @@ statistics that its rollout was collected under (the normaliser is updated after
 its first ratio is 1 and the KL rule measures only what the update itself did. Under torchrun
 each rank steps its own envs and `Comm` pools what the ranks share (gradients, normaliser
 statistics, the KL, the budget clock). Training ends with the evaluation table: the policy beside
-the zero-action replay, from perturbed frame 0 and from random start frames.
+the zero-action replay, from perturbed frame 0 and from random start frames; then the run's
+report.html (learning curves, the table, attention maps and bias terms, the episode rendered).
 """
 import argparse
 import csv
@@ -34,6 +36,11 @@ import signal
 import sys
 import time
 from dataclasses import dataclass, field
+
+# mujoco picks its OpenGL backend when it is first imported: without a display, the report renders
+# offscreen with EGL (set MUJOCO_GL=osmesa before running for software rendering instead)
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import torch
@@ -63,6 +70,7 @@ class Args:
     resume: str = field(default="", metadata={"help": "run folder to continue from its checkpoint"})
     eval: str = field(default="", metadata={"help": "checkpoint to evaluate (prints the table and exits)"})
     play: str = field(default="", metadata={"help": "checkpoint to watch in the MuJoCo viewer"})
+    report: str = field(default="", metadata={"help": "run folder: write its report.html (curves, table, attention, rendered episode) and exit"})
     horizon: int = field(default=32, metadata={"help": "rollout steps per env per iteration"})
     epochs: int = field(default=4, metadata={"help": "PPO epochs over each rollout"})
     minibatch: int = field(default=512, metadata={"help": "samples per gradient step (at most envs x horizon)"})
@@ -80,7 +88,8 @@ class Args:
     max_grad_norm: float = field(default=1.0, metadata={"help": "gradient clipping norm"})
     checkpoint_every: int = field(default=10, metadata={"help": "iterations between checkpoints"})
     eval_episodes: int = field(default=64, metadata={"help": "episodes per row of the evaluation table"})
-    no_eval: bool = field(default=False, metadata={"help": "skip the evaluation table at the end of training"})
+    no_eval: bool = field(default=False, metadata={"help": "skip the evaluation table and the report at the end of training"})
+    no_report: bool = field(default=False, metadata={"help": "skip report.html at the end of training (written after the evaluation table)"})
     threads: int = field(default=2, metadata={"help": "torch CPU threads"})
     physics_threads: int = field(default=2, metadata={"help": "MuJoCo batch threads"})
     list_tasks: bool = field(default=False, metadata={"help": "print the tasks (tool, object, duration, zero-shot pairs) and exit"})
@@ -738,6 +747,8 @@ def train(args):
     log_line(f"trained {state['env_steps']} env steps in {state['seconds'] / 60:.1f} min; checkpoint {ckpt_path}")
     if comm.main and not args.no_eval:
         print(evaluation_table(policy.eval(), dataclasses.replace(args, device=str(device)), args.policy, run_dir), flush=True)
+        if not args.no_report:
+            write_report(run_dir, policy, dataclasses.replace(args, device=str(device)))
     if comm.world > 1:
         dist.barrier()                                 # the other ranks wait for rank 0's table
     return {"checkpoint": ckpt_path, "policy": policy, "state": state}
@@ -798,6 +809,13 @@ def play(path, args, explicit=()):
             time.sleep(1 / tasks.FPS)
 
 
+def write_report(run_dir, policy, args):
+    """RUN_DIR/report.html of a run's policy (bench.write_report: bench.py imports everything,
+    training needs none of it)."""
+    import bench
+    print(f"report {bench.write_report(run_dir, policy, args)}", flush=True)
+
+
 def open_env(task, hand, reference, **kwargs):
     """envlib.Env on a reference recipe, with a bad reference file reported as a usage error."""
     try:
@@ -836,6 +854,9 @@ def main(argv=None):
             print(evaluation_table(policy, saved, saved.policy))
         elif args.play:
             play(args.play, args, explicit)
+        elif args.report:
+            policy, saved, _ = load_for_eval(os.path.join(args.report, "checkpoint.pt"), args)
+            write_report(args.report, policy, saved)
         else:
             if args.resume:  # the run's own settings, except budget, device, threads and the final table
                 ckpt = load_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
@@ -849,7 +870,8 @@ def main(argv=None):
     return 0
 
 
-RESUME_OVERRIDES = ("resume", "steps", "minutes", "device", "threads", "physics_threads", "no_eval", "eval_episodes")
+RESUME_OVERRIDES = ("resume", "steps", "minutes", "device", "threads", "physics_threads", "no_eval", "no_report",
+                    "eval_episodes")
 
 
 if __name__ == "__main__":

@@ -1596,3 +1596,109 @@ def test_nice_ticks_are_round_and_cover_the_range():
     assert bench.nice_ticks(-0.013, 0.27) == [-0.1, 0.0, 0.1, 0.2, 0.3]
     assert bench.nice_ticks(3.0, 3.0)[0] < 3.0 < bench.nice_ticks(3.0, 3.0)[-1]   # an empty range is widened
     assert [bench.tick_label(v) for v in (0.25, 40, 12000, 1500)] == ["0.25", "40", "12k", "1.5k"]
+
+
+# ==============================================================================================
+# report
+# ==============================================================================================
+import base64  # noqa: E402
+import re  # noqa: E402
+import struct  # noqa: E402
+import zlib  # noqa: E402
+
+REPORT_SECTIONS = ("curves", "evaluation", "attention", "rollout")
+REPORT_MAX_BYTES = 2 << 20          # the page stays small enough to mail
+BLANK_FRAME_STD = 10.0              # a blank (one-colour) frame has pixel std 0; a scene has far more
+
+
+def _report_of(run):
+    with open(os.path.join(run, "report.html")) as f:
+        return f.read()
+
+
+def _png_pixels(png):
+    """(h, w, 3) uint8 of a PNG as bench.png_bytes writes it (RGB, 'Up' filter on every row)."""
+    pos, idat = len(bench.PNG_SIGNATURE), b""
+    while pos < len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        data, pos = png[pos + 8:pos + 8 + length], pos + 12 + length
+        if kind == b"IHDR":
+            width, height = struct.unpack(">II", data[:8])
+        elif kind == b"IDAT":
+            idat += data
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + 3 * width)
+    assert (rows[:, 0] == bench.PNG_FILTER_UP).all()
+    return (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).astype(np.uint8).reshape(height, width, 3)
+
+
+@pytest.fixture(scope="module")
+def report_run(tmp_path_factory):
+    """A 2-iteration PhysGraph run without its evaluation table (tiny_run's report has one), then
+    its report by `python ppo.py --report` in a fresh process (ppo.py sets MUJOCO_GL before mujoco
+    is imported; this test process imported it already)."""
+    out = str(tmp_path_factory.mktemp("report"))
+    assert ppo.main(TINY + ["--policy", "physgraph", "--steps", "64", "--no-eval", "--out", out]) == 0
+    assert not os.path.exists(os.path.join(out, "report.html"))                      # --no-eval: no report either
+    result = subprocess.run([sys.executable, "ppo.py", "--report", out, "--threads", "1"], capture_output=True,
+                            text=True, cwd=os.path.dirname(os.path.abspath(ppo.__file__)))
+    assert result.returncode == 0 and "report.html" in result.stdout, result.stderr
+    return _report_of(out)
+
+
+def test_report_of_a_tiny_run_has_every_section(report_run):
+    page = report_run
+    assert len(page.encode()) < REPORT_MAX_BYTES
+    for key in REPORT_SECTIONS:
+        assert f'<section id="{key}">' in page
+    assert page.count("<polyline") >= len(bench.REPORT_CURVES)                      # one curve per chart
+    assert "No evaluation.md in the run folder" in page                              # trained with --no-eval
+    for group in ("serial heads", "synergy heads", "global heads"):
+        assert f"<h4>{group}</h4>" in page
+    for name in (*bench.BIAS_TERMS, "[POL]", "rh_state", "rh_thumb3", "lh_pinky1", "spoon", "bread"):
+        assert f">{name}<" in page, name                                            # terms and token names
+    assert page.count("the most contacts") == 1 and '<p class="facts">Measured over' in page
+    assert "No rendered frames:" in page or page.count("zero-action replay</th>") >= 1
+    # self-contained: every image inline, nothing to fetch
+    assert not re.findall(r'(?:src|href)="(?!data:)', page)
+
+
+def test_a_rendered_frame_is_not_blank(report_run):
+    reason = re.search(r"No rendered frames: ([^<]*)", report_run)
+    if reason:
+        pytest.skip(f"no GL backend: {reason.group(1)}")
+    strip = report_run[report_run.index('<section id="rollout">'):]
+    frames = re.findall(r'<img src="data:image/png;base64,([^"]+)"', strip)
+    assert len(frames) >= 2 * 2                                                     # policy and replay rows
+    pixels = _png_pixels(base64.b64decode(frames[0]))
+    assert pixels.shape == (bench.FRAME_HEIGHT, bench.FRAME_WIDTH, 3)
+    assert pixels.std() > BLANK_FRAME_STD and len(np.unique(pixels.reshape(-1, 3), axis=0)) > 100
+
+
+def test_training_writes_the_report_and_the_mlp_has_no_attention(tiny_run, tmp_path, monkeypatch):
+    page = _report_of(tiny_run)                                                     # written by the training
+    for key in REPORT_SECTIONS:
+        assert f'<section id="{key}">' in page
+    assert "<td>mlp, mean</td><td>frame 0 (perturbed)</td>" in page                 # the evaluation table
+    assert "The MLP baseline has no attention" in page and "head 0" not in page
+    tables = []                                                                     # --no-report: the table only
+    monkeypatch.setattr(ppo, "evaluation_table", lambda *a, **k: tables.append(a) or "")
+    run = str(tmp_path / "no_report")
+    assert ppo.main(TINY + ["--steps", "32", "--no-report", "--out", run]) == 0
+    assert len(tables) == 1 and not os.path.exists(os.path.join(run, "report.html"))
+
+
+def test_attention_rows_sum_to_one_and_the_bias_terms_sum_to_the_bias(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(1, contacts=[(0, THUMB3, TOOL)])
+    maps = bench.attention_and_bias(policy, obs)
+    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
+    *_, info = policy(obs, return_attention=True)
+    torch.testing.assert_close(sum(maps["terms"].values()), maps["bias"])
+    torch.testing.assert_close(maps["bias"], info["bias"][0])                         # the bias the attention used
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    maps = bench.attention_and_bias(no_bias, obs)
+    assert "terms" not in maps
+    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
+    labels = bench.token_labels(small_graph())
+    page = bench.report_attention_frame(no_bias, obs, labels, bench.token_blocks(small_graph()))
+    assert "bias terms" not in page and page.count("<h4>") == 3 and ">rh_thumb3<" in page     # three head groups
