@@ -267,11 +267,24 @@ def attention_statistics(policy, obs, layer=-1):
     return out
 
 
+def token_contact_features(graph):
+    """(T, F) bool: the link tokens' contact flag and contact force features (env.link_layout)."""
+    slices, _ = envlib.link_layout()
+    T, F = len(graph["token_type"]), max(graph["token_dim"])
+    mask = torch.zeros(T, F, dtype=torch.bool)
+    links = [i for i, t in enumerate(graph["token_type"]) if graph["token_type_names"][t].endswith("_link")]
+    for name in ("contact", "contact_force"):
+        mask[links, slices[name]] = True
+    return mask
+
+
 @torch.no_grad()
-def action_sensitivity(policy, obs, seed=0):
+def action_sensitivity(policy, obs, seed=0, token_contact=None):
     """Mean |change of the mean action| when the bias inputs change, relative to the mean |action|:
     every contact removed, every pair set in contact, every node moved 1 cm; and, for scale, the
-    tokens swapped with another sample's (contacts and positions kept)."""
+    tokens swapped with another sample's (contacts and positions kept). With `token_contact` (the
+    (T, F) mask of token_contact_features) also the contacts removed from the tokens instead: the
+    same information on the other path into the policy."""
     base = policy(obs)[0]                                                  # (B, A)
     scale = base.abs().mean().item()
     generator = torch.Generator().manual_seed(seed)
@@ -284,6 +297,8 @@ def action_sensitivity(policy, obs, seed=0):
         "positions_1cm": {**obs, "pos": obs["pos"] + SENSITIVITY_SHIFT_M * direction},
         "tokens_swapped": {**obs, "tokens": obs["tokens"].roll(1, 0)},
     }
+    if token_contact is not None:
+        changed["token_contacts_removed"] = {**obs, "tokens": obs["tokens"].masked_fill(token_contact, 0.0)}
     out = {"mean_abs_action": scale}
     for name, o in changed.items():
         out[f"sensitivity_{name}"] = (policy(o)[0] - base).abs().mean().item() / scale
@@ -317,7 +332,8 @@ def bench_bias(checkpoint, envs=16, steps=96):
     print(f"bias_checkpoint: {checkpoint}")
     print(f"bias_samples: {len(obs['tokens'])}")
     for label, policy in (("init", fresh), ("trained", trained)):
-        measured = {**action_sensitivity(policy, obs), **attention_statistics(policy, obs)}
+        measured = {**action_sensitivity(policy, obs, token_contact=token_contact_features(e.graph)),
+                    **attention_statistics(policy, obs)}
         if policy.bias is not None:
             measured.update(bias_parameters(policy))
         for key, value in measured.items():
