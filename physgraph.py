@@ -31,8 +31,13 @@ token space first (contact bits, positions) as three channels that a per-head ma
 The attention (BiasedAttention) mixes the bias a batch chunk at a time, so that neither the
 (B, H, T+1, T+1) bias nor its gradient is ever stored; `return_attention=True` runs the plain
 formula instead (the tests hold the two equal).
-Every bias parameter starts non-zero (tables N(0, 0.02), lambdas 1, priors small), so every
-term gets a gradient from the first step (b_edge[:, 2] only once a contact occurs).
+The priors start large enough to shape attention from the first forward, chosen by measurement
+(README "Biases that act"): alpha_ser = alpha_syn = 3 (a serial head puts ~0.8 of its mass on
+hop <= 1 pairs, uniform attention 0.10), b_edge[:, contact] = 2 above the other edge types, w_geo
+= 1 with sigma = 5 cm (a hand's scale), b_sp[h, d] = -0.3 d; lambdas 1, tables + N(0, 0.02).
+Every bias parameter is non-zero, so every term gets a gradient from the first step (b_edge[:, 2]
+only once a contact occurs). The transformer's weights start at N(0, 0.1) (not nanoGPT's 0.02),
+so that a change of attention moves the tokens from the start.
 
 Usage:
     graph = env.graph                                   # dict of lists / numpy arrays, see PhysicalGraph
@@ -78,7 +83,7 @@ class PhysGraphConfig:
     sigma_init: float = 0.05                  # initial RBF bandwidth sigma (metres)
     spatial_decay: float = 0.3                # initial b_sp[h, d] = -spatial_decay * d (+ N(0, 0.02))
     use_bias: bool = True                     # False: no-bias ablation (no bias module, no contact/pos)
-    block_init_std: float = 0.02              # std of the transformer layers' initial weights (nanoGPT: 0.02)
+    block_init_std: float = 0.1               # std of the transformer layers' initial weights (README "Biases that act")
     bf16: bool = False                        # tokenizer + transformer matmuls in bf16 on the CPU (autocast)
     log_std_init: float = -3.0                # initial state-independent log std of the actions (ppo's default)
 
