@@ -1493,3 +1493,44 @@ def test_retargeted_reference_fits_the_fingertips_and_replays_a_second(hand):
         obs, reward, _, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
         assert info["diverged"] == 0 and torch.isfinite(obs["tokens"]).all() and torch.isfinite(reward).all()
     assert obs["tokens"].shape == (2, 2 * (HAND_FACTS[hand][0] + 1) + 2, e.token_dim)
+
+
+# ==============================================================================================
+# bench.py table: the paper's Table I / II over seeds, resumable, with learning curves
+# ==============================================================================================
+import json  # noqa: E402
+import xml.etree.ElementTree as ET  # noqa: E402
+
+import bench  # noqa: E402
+
+SVG = "{http://www.w3.org/2000/svg}"
+
+
+def test_svg_line_chart_is_valid_xml_with_one_polyline_per_series():
+    series = [{"label": "physgraph", "x": [0, 2048, 4096], "y": [0.1, float("nan"), 0.8],
+               "band_low": [0.0, 0.2, 0.7], "band_high": [0.2, 0.4, 0.9]},
+              {"label": "nobias & <mlp>", "x": [0, 2048, 4096], "y": [0.0, 0.2, 0.5], "color": "#123456"},
+              {"label": "one point", "x": [1000], "y": [0.4]}]
+    root = ET.fromstring(bench.svg_line_chart("success rate", "env steps", "SR", series, width=400, height=300))
+    assert root.tag == SVG + "svg" and root.get("width") == "400" and root.get("height") == "300"
+    lines = root.findall(f".//{SVG}polyline")
+    assert len(lines) == 3 and len(root.findall(f".//{SVG}polygon")) == 1      # one band
+    assert len(lines[0].get("points").split()) == 2                           # the NaN point left out
+    assert lines[1].get("stroke") == "#123456"
+    assert "nobias & <mlp>" in [t.text for t in root.iter(SVG + "text")]      # escaped, then read back
+    for line in lines:                                                        # every point inside the chart
+        for point in line.get("points").split():
+            x, y = map(float, point.split(","))
+            assert 0 <= x <= 400 and 0 <= y <= 300
+    empty = ET.fromstring(bench.svg_line_chart("empty", "x", "y", []))
+    assert not empty.findall(f".//{SVG}polyline")
+    panels = ET.fromstring(bench.svg_panels([bench.svg_line_chart("a", "x", "y", series[:1])] * 2, 480, 320))
+    assert panels.get("width") == "960" and len(panels.findall(f".//{SVG}polyline")) == 2
+
+
+def test_nice_ticks_are_round_and_cover_the_range():
+    assert bench.nice_ticks(0, 229376) == [0, 50000, 100000, 150000, 200000, 250000]
+    assert bench.nice_ticks(0.0, 1.0) == [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+    assert bench.nice_ticks(-0.013, 0.27) == [-0.1, 0.0, 0.1, 0.2, 0.3]
+    assert bench.nice_ticks(3.0, 3.0)[0] < 3.0 < bench.nice_ticks(3.0, 3.0)[-1]   # an empty range is widened
+    assert [bench.tick_label(v) for v in (0.25, 40, 12000, 1500)] == ["0.25", "40", "12k", "1.5k"]
