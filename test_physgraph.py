@@ -1534,3 +1534,197 @@ def test_nice_ticks_are_round_and_cover_the_range():
     assert bench.nice_ticks(-0.013, 0.27) == [-0.1, 0.0, 0.1, 0.2, 0.3]
     assert bench.nice_ticks(3.0, 3.0)[0] < 3.0 < bench.nice_ticks(3.0, 3.0)[-1]   # an empty range is widened
     assert [bench.tick_label(v) for v in (0.25, 40, 12000, 1500)] == ["0.25", "40", "12k", "1.5k"]
+
+
+def _table(tmp_path, *flags):
+    """A TableConfig of one task (cut_bread) in tmp_path/table; more flags as `bench.py table` takes them."""
+    return bench.parse_table_args(["--tasks", "cut_bread", "--out", str(tmp_path / "table"), "--steps", "4096",
+                                   "--eval-episodes", "4", *flags])
+
+
+def _fake_finished_run(cfg, run, sr, e_t, seconds=60.0, eval_episodes=None):
+    """A run folder as ppo.py leaves it after training and evaluation, with hand-written numbers:
+    every row's SR is `sr` (the replay's 0.25, with noise 0.5), E_t `e_t` (E_r, E_j, E_ft derived
+    from it), and a progress.csv of two iterations ending at the table's steps after `seconds`."""
+    run_dir, args = cfg.run_dir(run), cfg.run_args(run)
+    os.makedirs(run_dir, exist_ok=True)
+    rows = []
+    for actions, who, _ in ppo.EVALUATION_ROWS:
+        for start, _ in ppo.EVALUATION_STARTS:
+            success = sr if who == "policy" else (0.25 if actions == "mean" else 0.5)
+            rows.append({"actions": actions, "policy": who, "start": start, "success": success, "E_t": e_t,
+                         "E_r": 10 * e_t, "E_j": 2 * e_t, "E_ft": 3 * e_t, "return": 100.0})
+    meta = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "seed")}
+    with open(os.path.join(run_dir, "evaluation.json"), "w") as f:
+        json.dump({**meta, "eval_episodes": eval_episodes or cfg.eval_episodes, "rows": rows}, f)
+    _fake_progress(run_dir, [cfg.steps // 2, cfg.steps], [seconds / 2, seconds])
+
+
+def _fake_progress(run_dir, env_steps, seconds):
+    with open(os.path.join(run_dir, "progress.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, ppo.COLUMNS)
+        writer.writeheader()
+        for i, (n, s) in enumerate(zip(env_steps, seconds)):
+            writer.writerow({**{c: 0.5 for c in ppo.COLUMNS}, "iteration": i + 1, "env_steps": n, "seconds": s,
+                             "success_rate": 0.1 * (i + 1), "env_reward": 10.0 + i, "kl_per_epoch": "0.1 0.1"})
+
+
+def test_table_takes_mean_and_sample_std_over_seeds_marks_the_best_and_shows_the_paper(tmp_path):
+    cfg = _table(tmp_path, "--policies", "physgraph,mlp", "--seeds", "0,1,2")
+    for seed, (sr, e_t) in enumerate([(1.0, 1.0), (0.5, 2.0), (0.75, 3.0)]):
+        _fake_finished_run(cfg, bench.TableRun("cut_bread", "artimano", "physgraph", seed), sr, e_t, seconds=120.0)
+    for seed in (0, 1):  # mlp: the same mean SR, a lower E_t (the tie-break), and seed 2 missing
+        _fake_finished_run(cfg, bench.TableRun("cut_bread", "artimano", "mlp", seed), 0.75, 1.0 + seed)
+    bench.write_table(cfg)
+    with open(tmp_path / "table" / "table.csv") as f:
+        rows = {r["row"]: r for r in csv.DictReader(f)}
+    pg_row, mlp_row, replay = rows["physgraph"], rows["mlp"], rows["zero-action replay"]
+    assert float(pg_row["SR_mean"]) == pytest.approx(0.75) and float(pg_row["SR_std"]) == pytest.approx(0.25)
+    assert float(pg_row["E_t_mean"]) == pytest.approx(2.0) and float(pg_row["E_t_std"]) == pytest.approx(1.0)
+    assert float(pg_row["E_ft_mean"]) == pytest.approx(6.0) and pg_row["runs"] == "3"
+    assert float(mlp_row["E_t_mean"]) == pytest.approx(1.5) and mlp_row["runs"] == "2"
+    assert (mlp_row["best"], pg_row["best"]) == ("True", "False")     # SR tied: the lower E_t wins
+    assert float(pg_row["env_steps"]) == 4096 and float(pg_row["train_minutes"]) == pytest.approx(2.0)
+    assert float(pg_row["steps_per_s"]) == pytest.approx(4096 / 120.0)
+    assert float(pg_row["paper_SR"]) == 90.05 and float(mlp_row["paper_E_ft"]) == 2.01   # Table I, cut_bread
+    assert replay["runs"] == "5" and float(replay["SR_mean"]) == 0.25 and float(replay["SR_std"]) == 0.0
+    assert replay["SR_sampled_mean"] == ""                            # a floor stands for its own actions only
+    noisy = rows["replay + physgraph's noise"]
+    assert float(noisy["SR_sampled_mean"]) == 0.5 and noisy["SR_mean"] == "" and noisy["runs"] == "3"
+    md = (tmp_path / "table" / "table.md").read_text()
+    assert md.count("Made by `python bench.py table --tasks cut_bread") == 1
+    assert "| **mlp** (best) | 2 | 75 ± 0 |" in md and "| physgraph | 3 | 75 ± 25 |" in md
+    assert "90.05 / 0.69 / 2.17 / 1.42 (PhysGraph (full))" in md
+    assert "Not finished (1 of 6 runs): cut_bread_artimano_mlp_s2" in md
+    svg = ET.parse(tmp_path / "table" / "curves_cut_bread_artimano.svg").getroot()
+    assert len(svg.findall(f".//{SVG}polyline")) == 4 and len(svg.findall(f".//{SVG}polygon")) == 4  # 2 panels x 2
+    assert "curves_cut_bread_artimano.svg" in md and "<svg" in (tmp_path / "table" / "curves.html").read_text()
+
+
+class _Exited:
+    """A process that has already ended with `returncode`."""
+
+    def __init__(self, returncode):
+        self.returncode = returncode
+
+    def poll(self):
+        return self.returncode
+
+
+class _FakeTraining:
+    """Stands in for start_run: records each command and, unless the run is in `fail`, leaves
+    the folder of a finished run (evaluation.json, progress.csv at the table's steps)."""
+
+    def __init__(self, cfg, fail=()):
+        self.cfg, self.fail, self.commands = cfg, fail, []
+
+    def __call__(self, command, log_path):
+        self.commands.append(command)
+        run_dir = command[command.index("--out" if "--out" in command else "--resume") + 1]
+        run = next(r for r in self.cfg.runs() if self.cfg.run_dir(r) == run_dir)
+        with open(log_path, "a") as log:
+            log.write("Traceback: boom\n" if run.name in self.fail else "trained\n")
+        if run.name not in self.fail:
+            _fake_finished_run(self.cfg, run, 0.5, 1.0)
+        return _Exited(1 if run.name in self.fail else 0)
+
+
+def test_table_skips_finished_runs_resumes_interrupted_ones_and_reports_failures(tmp_path, monkeypatch, capsys):
+    cfg = _table(tmp_path, "--policies", "mlp", "--seeds", "0,1,2,3,4")
+    finished, interrupted, stale, new, failing = cfg.runs()
+    _fake_finished_run(cfg, finished, 1.0, 1.0)
+    for run in (interrupted, stale):   # a checkpoint of the run's own settings, no up-to-date evaluation
+        os.makedirs(cfg.run_dir(run))
+        torch.save({"args": dataclasses.asdict(cfg.run_args(run))}, os.path.join(cfg.run_dir(run), "checkpoint.pt"))
+    _fake_progress(cfg.run_dir(interrupted), [1024], [10.0])
+    _fake_finished_run(cfg, stale, 1.0, 1.0, eval_episodes=cfg.eval_episodes + 1)
+    fake = _FakeTraining(cfg, fail={failing.name})
+    monkeypatch.setattr(bench, "start_run", fake)
+    assert bench.run_table(cfg) == 1
+    out = capsys.readouterr().out
+    assert "5 runs" in out and "1 finished, 2 to continue, 2 to train" in out
+    assert "FAILED cut_bread_artimano_mlp_s4 (exit code 1)" in out and "Traceback: boom" in out
+    assert "[4/5 done, 1 failed]" in out and "left" in out
+    by_dir = {c[c.index("--out" if "--out" in c else "--resume") + 1]: c for c in fake.commands}
+    assert set(by_dir) == {cfg.run_dir(r) for r in (interrupted, stale, new, failing)}   # the finished one skipped
+    tail = ["--steps", "4096", "--minutes", "0", "--eval-episodes", "4", "--threads", "1", "--physics-threads", "1"]
+    for run in (interrupted, stale):
+        assert by_dir[cfg.run_dir(run)][1:] == [os.path.join(bench.HERE, "ppo.py"), "--resume", cfg.run_dir(run)] + tail
+    command = by_dir[cfg.run_dir(new)]
+    assert command[0] == sys.executable and command[command.index("--seed") + 1] == "3"
+    assert command[command.index("--policy") + 1] == "mlp" and command[-len(tail):] == tail
+    with open(tmp_path / "table" / "table.csv") as f:
+        assert next(r for r in csv.DictReader(f) if r["row"] == "mlp")["runs"] == "4"   # from what finished
+    fake.commands.clear()
+    assert bench.run_table(cfg) == 1 and [c[c.index("--seed") + 1] for c in fake.commands] == ["4"]   # only the failed
+
+
+def test_table_refuses_a_folder_that_holds_another_run(tmp_path, capsys):
+    cfg = _table(tmp_path, "--policies", "mlp", "--seeds", "0")
+    _fake_finished_run(cfg, cfg.runs()[0], 1.0, 1.0)
+    argv = ["--tasks", "cut_bread", "--policies", "mlp", "--seeds", "0", "--out", cfg.out, "--reference", "clean"]
+    assert bench.table_main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds a run with reference 'demonstration', not 'clean'" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--tasks", "juggle"], "unknown task 'juggle'; valid tasks: brush_whiteboard,"),
+    (["--policies", "mlp,lstm"], "unknown policy 'lstm'; valid policies: physgraph, nobias, mlp"),
+    (["--hands", "robotiq"], "unknown hand 'robotiq'; valid hands: artimano"),
+    (["--seeds", "0,x"], "--seeds must be different whole numbers >= 0"),
+    (["--seeds", "1,1"], "--seeds must be different whole numbers >= 0"),
+    (["--jobs", "0"], "--jobs must be 1 or more; got 0"),
+    (["--envs", "8"], "--minibatch must be at most --envs x --horizon = 256"),
+    (["--", "--seed", "3"], "--seed cannot follow `--`: bench.py table sets it for every run"),
+])
+def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
+    assert bench.main(["table", "--dry-run"] + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_table_time_left_from_finished_runs_of_each_policy():
+    finished = [("mlp", 60.0), ("mlp", 120.0), ("physgraph", 300.0)]
+    # mlp 90 s, physgraph 300 s, nobias (none finished) the mean of all, 160 s; two at a time
+    assert bench.estimate_seconds_left(finished, ["mlp", "physgraph", "nobias"], jobs=2) == pytest.approx(275.0)
+    assert bench.estimate_seconds_left(finished, ["mlp"], jobs=2) == pytest.approx(90.0)
+    assert bench.estimate_seconds_left([], ["mlp"], jobs=2) is None
+
+
+def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
+    """Two real ppo.py runs (nobias, mlp) at the tiny-run flags of the tests above, launched in
+    parallel; every number of table.csv is its run's own evaluation.json, and a second call
+    trains nothing."""
+    tiny = dict(zip(TINY[::2], TINY[1::2]))
+    own = ["--envs", tiny["--envs"], "--eval-episodes", tiny["--eval-episodes"]]
+    ppo_flags = [x for flag in ("--horizon", "--minibatch", "--epochs") for x in (flag, tiny[flag])]
+    argv = ["table", "--tasks", "cut_bread", "--policies", "nobias,mlp", "--seeds", "0", "--steps", "128",
+            "--out", str(tmp_path / "table"), *own, "--", *ppo_flags]
+    assert bench.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "0 finished, 0 to continue, 2 to train" in out and "[2/2 done]" in out
+    with open(tmp_path / "table" / "table.csv") as f:
+        rows = {r["row"]: r for r in csv.DictReader(f)}
+    for policy in ("nobias", "mlp"):
+        run_dir = tmp_path / "table" / f"cut_bread_artimano_{policy}_s0"
+        evaluation = json.loads((run_dir / "evaluation.json").read_text())
+        assert (evaluation["policy"], evaluation["seed"], evaluation["eval_episodes"]) == (policy, 0, 2)
+        got = {(r["actions"], r["policy"], r["start"]): r for r in evaluation["rows"]}
+        for column, actions, start, metric in bench.TABLE_METRICS:
+            assert float(rows[policy][f"{column}_mean"]) == got[actions or "mean", "policy", start][metric]
+            if actions != "sampled":
+                assert float(rows["zero-action replay"][f"{column}_mean"]) == pytest.approx(
+                    got[actions or "mean", "replay", start][metric])
+            if actions != "mean":
+                assert float(rows[f"replay + {policy}'s noise"][f"{column}_mean"]) == \
+                    got[actions or "sampled", "replay", start][metric]
+        with open(run_dir / "progress.csv") as f:
+            progress = list(csv.DictReader(f))
+        assert float(rows[policy]["env_steps"]) == float(progress[-1]["env_steps"]) == 128
+        assert "$ " in (run_dir / "train.log").read_text() and os.path.isfile(run_dir / "checkpoint.pt")
+    assert "cut_bread (OakInk2 083f7@0), artimano" in (tmp_path / "table" / "table.md").read_text()
+    ET.parse(tmp_path / "table" / "curves_cut_bread_artimano.svg")
+    monkeypatch.setattr(bench, "start_run", lambda *a: pytest.fail("a finished run was started again"))
+    assert bench.main(argv) == 0
+    assert "2 finished, 0 to continue, 0 to train" in capsys.readouterr().out
