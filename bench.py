@@ -384,7 +384,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 RUN_IDENTITY = ("task", "hand", "reference", "policy", "preset", "seed")   # in evaluation.json and checkpoint.pt
 RUN_BUDGET = ("envs", "steps", "minutes")      # in checkpoint.pt: a run with another budget cannot go on
 TABLE_SETS = ("task", "hand", "policy", "seed", "reference", "envs", "steps", "minutes", "eval_episodes", "out",
-              "threads", "physics_threads", "resume", "eval", "play", "list_tasks")   # not for the extra ppo flags
+              "threads", "physics_threads", "resume", "eval", "play", "list_tasks", "no_eval")   # not after `--`
 POLL_SECONDS = 1.0            # how often the launcher looks at its running trainings
 LOG_TAIL_LINES = 15           # lines of a failed run's log that are printed
 
@@ -633,9 +633,11 @@ def why_unfinished(run, cfg, returncode):
     if returncode:
         return f"exit code {returncode}"
     run_dir = cfg.run_dir(run)
-    if not is_finished(read_evaluation(run_dir), read_progress(run_dir), run, cfg):
-        return "ended without its evaluation"
-    return None
+    if is_finished(read_evaluation(run_dir), read_progress(run_dir), run, cfg):
+        return None
+    if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        return "stopped before its evaluation, e.g. by Ctrl-C; the next call continues it from its checkpoint"
+    return "ended without a checkpoint or an evaluation"
 
 
 def run_table(cfg):

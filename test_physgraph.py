@@ -1677,6 +1677,7 @@ def test_table_refuses_a_folder_that_holds_another_run(tmp_path, capsys):
     (["--jobs", "0"], "--jobs must be 1 or more; got 0"),
     (["--envs", "8"], "--minibatch must be at most --envs x --horizon = 256"),
     (["--", "--seed", "3"], "--seed cannot follow `--`: bench.py table sets it for every run"),
+    (["--", "--no-eval"], "--no-eval cannot follow `--`"),
 ])
 def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
     assert bench.main(["table", "--dry-run"] + argv) == 2
