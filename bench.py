@@ -1373,15 +1373,17 @@ FACT_SHARES = (  # attention_statistics key: what it measures
     ("serial_on_contact", "the serial heads on the pairs in contact"),
     ("synergy_on_contact", "the synergy heads on them"), ("global_on_contact", "the global heads on them"))
 FACT_SENSITIVITIES = (  # action_sensitivity key: what was changed
-    ("no_contacts", "every contact removed"), ("all_contacts", "every pair set in contact"),
+    ("no_contacts", "every contact removed from the bias"),
+    ("token_contacts_removed", "the contacts removed from the tokens instead"), ("all_contacts", "every pair set in contact"),
     ("positions_1cm", "every node moved 1 cm"), ("tokens_swapped", "for scale, the tokens swapped with another sample's"))
 FACT_PARAMETERS = ("lambda_spatial", "lambda_edge", "lambda_geometric", "alpha_serial", "alpha_synergy", "sigma_m",
                    "edge_contact_minus_none_mean")   # bias_parameters keys
 
 
 def percent(share):
-    """A share as a percentage with two significant digits: 23%, 0.0087%."""
-    return f"{100 * share:.2g}%"
+    """A share as a percentage, two significant digits below 10 %: 110%, 23%, 0.53%, 0.0087%."""
+    value = 100 * share
+    return f"{value:.0f}%" if value >= 10 else f"{value:.2g}%"
 
 
 def report_facts(policy, args, env):
