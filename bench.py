@@ -319,6 +319,8 @@ def action_sensitivity(policy, obs, seed=0, token_contact=None):
     }
     if token_contact is not None:
         changed["token_contacts_removed"] = {**obs, "tokens": obs["tokens"].masked_fill(token_contact, 0.0)}
+    if getattr(policy, "bias", None) is None:   # no-bias ablation: contacts and positions are not inputs
+        changed = {k: v for k, v in changed.items() if k in ("tokens_swapped", "token_contacts_removed")}
     out = {"mean_abs_action": scale}
     for name, o in changed.items():
         out[f"sensitivity_{name}"] = (policy(o)[0] - base).abs().mean().item() / scale
@@ -360,7 +362,7 @@ def bench_bias(checkpoint, envs=16, steps=96):
     """measure_biases of a checkpoint's policy, printed."""
     trained, args, e = ppo.load_for_eval(checkpoint, ppo.Args())
     if args.policy == "mlp":
-        raise SystemExit("error: the MLP has no bias or attention to measure")
+        raise ppo.UsageError("the MLP has no bias or attention to measure")
     measured = measure_biases(trained, args, e, envs, steps)
     print(f"bias_checkpoint: {checkpoint}")
     print(f"bias_samples: {measured['samples']}")
@@ -1393,7 +1395,7 @@ def report_facts(policy, args, env):
     shares = "; ".join(f"{what}: {trained[key]:.2f} ({init[key]:.2f}; uniform {trained[key + '_uniform']:.2f})"
                        for key, what in FACT_SHARES if key in trained)
     changes = "; ".join(f"{what}: {percent(trained['sensitivity_' + key])} ({percent(init['sensitivity_' + key])})"
-                        for key, what in FACT_SENSITIVITIES)
+                        for key, what in FACT_SENSITIVITIES if 'sensitivity_' + key in trained)   # no-bias: tokens only
     text = (f"Measured over {m['samples']} observations of this policy's mean-action rollout from random start "
             f"frames (bench.py bias), after training and, in brackets, at initialisation (a fresh policy of seed "
             f"{args.seed} with the trained observation normaliser). Share of each token row's attention in the last "
@@ -1524,7 +1526,11 @@ def main(argv=None):
     if args.what == "bias":
         if not args.checkpoint:
             parser.error("bias needs a checkpoint: python bench.py bias runs/RUN/checkpoint.pt")
-        bench_bias(args.checkpoint)
+        try:
+            bench_bias(args.checkpoint)
+        except ppo.UsageError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

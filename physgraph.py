@@ -553,8 +553,8 @@ class PhysGraphPolicy(nn.Module):
         self._init_transformer()
 
     def _init_transformer(self):
-        # tokenizers and heads are orthogonal (mlp); the transformer is nanoGPT-style
-        # normal(0.02), its residual projections scaled down by depth
+        # tokenizers and heads are orthogonal (mlp); the transformer is normal(block_init_std)
+        # (nanoGPT's layout at a larger std), its residual projections scaled down by depth
         for m in self.blocks.modules():
             if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, std=self.cfg.block_init_std)

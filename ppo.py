@@ -198,7 +198,8 @@ def make_learner(args, env):
     device = torch.device(args.device)
     policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
     bias = list(policy.bias.parameters()) if getattr(policy, "bias", None) is not None else []
-    others = [p for p in policy.parameters() if all(p is not b for b in bias)]
+    bias_ids = {id(p) for p in bias}
+    others = [p for p in policy.parameters() if id(p) not in bias_ids]
     groups = [{"params": others, "lr_scale": 1.0}] + ([{"params": bias, "lr_scale": args.bias_lr_scale}] if bias else [])
     optimizer = torch.optim.Adam(groups, lr=args.lr, eps=1e-5)
     set_lr(optimizer, {}, args.lr)
@@ -332,6 +333,10 @@ def restore(ckpt, policy, value_norm, optimizer, env):
     """Weights, normalisers, optimiser and RNG states of a checkpoint, in place."""
     policy.load_state_dict(ckpt["policy"])
     value_norm.load_state_dict(ckpt["value_norm"])
+    saved_groups = len(ckpt["optimizer"]["param_groups"])
+    if saved_groups != len(optimizer.param_groups):   # checkpoints from before the bias had its own group
+        raise UsageError(f"the checkpoint's optimiser has {saved_groups} parameter group(s), this version "
+                         f"{len(optimizer.param_groups)}: it cannot be resumed (--eval still reads it)")
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     env.rng.bit_generator.state = ckpt["rng"]["env"]
@@ -466,6 +471,7 @@ def evaluation_table(policy, args, label, run_dir=None):
 
 
 def write_atomic(path, text):
+    """Write a text file through a temporary file and a rename: readers never see half of it."""
     with open(path + ".tmp", "w") as f:
         f.write(text)
     os.replace(path + ".tmp", path)
@@ -593,7 +599,7 @@ def rollout_advantages(policy, value_norm, rollout, obs, args):
 def set_lr(optimizer, state, lr):
     state["lr"] = lr
     for group in optimizer.param_groups:   # the bias parameters' group at lr_scale times the rest
-        group["lr"] = lr * group["lr_scale"]
+        group["lr"] = lr * group.get("lr_scale", 1.0)
 
 
 def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state, comm=SINGLE):
@@ -748,7 +754,10 @@ def train(args):
     if comm.main and not args.no_eval:
         print(evaluation_table(policy.eval(), dataclasses.replace(args, device=str(device)), args.policy, run_dir), flush=True)
         if not args.no_report:
-            write_report(run_dir, policy, dataclasses.replace(args, device=str(device)))
+            try:   # a finished, evaluated run never fails on its report
+                write_report(run_dir, policy, dataclasses.replace(args, device=str(device)))
+            except Exception as exc:
+                print(f"report not written ({type(exc).__name__}: {exc}); retry with --report {run_dir}", flush=True)
     if comm.world > 1:
         dist.barrier()                                 # the other ranks wait for rank 0's table
     return {"checkpoint": ckpt_path, "policy": policy, "state": state}

@@ -482,6 +482,14 @@ def test_bias_terms_sum_to_the_bias(policy):
     assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
     torch.testing.assert_close(sum(terms.values()), policy.bias(obs['contact'], obs['pos']))
     assert (terms['geometric'][:, :, token_of(THUMB1), token_of(THUMB2)] == 0).all()   # hop 1 <= d0: gated
+    n_special = CFG.n_serial_heads + CFG.n_synergy_heads
+    assert (terms['anatomical'][:, n_special:] == 0).all()                           # global heads
+    b, g = policy.bias, policy.graph
+    spatial = b.lambda_spatial * b.spatial_table[:, g.hop_distance]                  # (H, N, N)
+    torch.testing.assert_close(terms['spatial'][0, :, 1:, 1:], spatial[:, g.token_to_node[1:]][:, :, g.token_to_node[1:]])
+    assert (terms['pol'][:, :, 1:, 1:] == 0).all() and (terms['spatial'][:, :, 0] == 0).all()
+    contact_pair = terms['edge'][0, :, token_of(THUMB3), token_of(TOOL)] - terms['edge'][1, :, token_of(THUMB3), token_of(TOOL)]
+    torch.testing.assert_close(contact_pair, b.lambda_edge * (b.edge_table[:, pg.EDGE_CONTACT] - b.edge_table[:, pg.EDGE_NONE]))
 
 
 def test_bias_parameters_have_their_own_learning_rate():
@@ -508,7 +516,7 @@ def test_bias_measurements_see_what_the_bias_sees():
         model.update_normalizer(obs)
     s_full, s_none = bench.action_sensitivity(full, obs), bench.action_sensitivity(no_bias, obs)
     for key in ("no_contacts", "all_contacts", "positions_1cm"):
-        assert s_full[f"sensitivity_{key}"] > 0 and s_none[f"sensitivity_{key}"] == 0
+        assert s_full[f"sensitivity_{key}"] > 0 and f"sensitivity_{key}" not in s_none   # not its inputs
     assert s_none["sensitivity_tokens_swapped"] > 0
     stats = bench.attention_statistics(full, obs)
     serial = full.graph.lift(torch.nn.functional.pad(full.graph.serial_mask, (0, 1, 0, 1)))[1:]
@@ -1289,6 +1297,32 @@ def test_checkpoint_for_another_policy_is_refused(tiny_run, capsys):
     assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
     err = capsys.readouterr().err.strip()
     assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
+
+
+def test_resume_refuses_an_optimiser_with_other_parameter_groups(tiny_run, tmp_path, capsys):
+    """A checkpoint from before the bias parameters had their own Adam group cannot be resumed:
+    one line, exit 2. One whose groups lack lr_scale (older torch state) resumes at scale 1."""
+    for groups, code in (("extra", 2), ("no_scale", 0)):
+        run = tmp_path / groups
+        shutil.copytree(tiny_run, run)
+        ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+        if groups == "extra":
+            ckpt["optimizer"]["param_groups"].append(dict(ckpt["optimizer"]["param_groups"][0], params=[]))
+        else:
+            del ckpt["optimizer"]["param_groups"][0]["lr_scale"]
+        torch.save(ckpt, run / "checkpoint.pt")
+        assert ppo.main(["--resume", str(run), "--steps", "128", "--no-eval"]) == code
+        err = capsys.readouterr().err.strip()
+        assert (code == 0) == (err == "") and len(err.splitlines()) <= 1
+        if code == 2:
+            assert "cannot be resumed" in err
+
+
+def test_bench_bias_refuses_bad_checkpoints_in_one_line(tiny_run, capsys):
+    assert bench.main(["bias", os.path.join(tiny_run, "missing.pt")]) == 2
+    assert bench.main(["bias", os.path.join(tiny_run, "checkpoint.pt")]) == 2     # an MLP run
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "not found" in err[0] and "no bias" in err[1]
 
 
 def test_command_line_exit_code():
