@@ -31,12 +31,12 @@ import zlib
 from dataclasses import dataclass
 from xml.sax.saxutils import escape as xml_escape
 
+import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco is imported
 import mujoco
 import mujoco.batch
 import numpy as np
 import torch
 
-import env as envlib
 import hands
 import physgraph
 import ppo

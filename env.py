@@ -30,7 +30,13 @@ links, then tool and object), T tokens, F features, A actions, P monitored conta
 hand's fingers (2D fingertips), J a hand's actuated joints, R an articulated tool's joints.
 """
 import os
+import sys
 from dataclasses import dataclass, field
+
+# mujoco picks its OpenGL backend when it is first imported: without a display, offscreen rendering
+# (the run report) uses EGL (set MUJOCO_GL=osmesa before running for software rendering instead)
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import mujoco.batch

@@ -31,10 +31,10 @@ token space first (contact bits, positions) as three channels that a per-head ma
 The attention (BiasedAttention) mixes the bias a batch chunk at a time, so that neither the
 (B, H, T+1, T+1) bias nor its gradient is ever stored; `return_attention=True` runs the plain
 formula instead (the tests hold the two equal).
-The priors start large enough to shape attention from the first forward, chosen by measurement
-(README "Biases that act"): alpha_ser = alpha_syn = 3 (a serial head puts ~0.8 of its mass on
-hop <= 1 pairs, uniform attention 0.10), b_edge[:, contact] = 2 above the other edge types, w_geo
-= 1 with sigma = 5 cm (a hand's scale), b_sp[h, d] = -0.3 d; lambdas 1, tables + N(0, 0.02).
+The priors start large enough to shape attention from the first forward (values chosen by
+measurement, README "Biases that act"): alpha_ser = alpha_syn = 3, b_edge[:, contact] = 2 above
+the other edge types, w_geo = 1 with sigma = 5 cm (a hand's scale), b_sp[h, d] = -0.3 d; lambdas
+1, tables + N(0, 0.02).
 Every bias parameter is non-zero, so every term gets a gradient from the first step (b_edge[:, 2]
 only once a contact occurs). The transformer's weights start at N(0, 0.1) (not nanoGPT's 0.02),
 so that a change of attention moves the tokens from the start.

@@ -37,11 +37,6 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-# mujoco picks its OpenGL backend when it is first imported: without a display, the report renders
-# offscreen with EGL (set MUJOCO_GL=osmesa before running for software rendering instead)
-if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
 import numpy as np
 import torch
 import torch.distributed as dist
