@@ -2,7 +2,9 @@
 
 1. physgraph.py: each bias term against a hand computation of the paper's formula on a small
    hand-made graph, gradients of every parameter, batch independence, the no-bias ablation,
-   SDPA against explicit softmax attention, the running normaliser.
+   SDPA against explicit softmax attention, the running normaliser; the priors shape attention
+   at initialisation, the four bias terms sum to the bias, the bias parameters' own learning
+   rate, the bench.py bias measurements.
 2. env.py and tasks/: the graph derived from the MJCF, contacts against MuJoCo's own contact list
    and forces against mj_contactForce (an articulated tool too), every task's reference against
    the 5 mm penetration check and its zero-action replay for a second, the reference cache,
@@ -18,6 +20,9 @@
    evaluation across tasks of one node structure.
 5. Hands: graphs and couplings of Shadow, Allegro and Inspire, every task's scene for each, and
    retargeted references (fingertip error, a one-second replay).
+6. bench.py table: aggregation over seeds, best marking, skipping and resuming runs, failures,
+   bad flags, the SVG chart, and a tiny end-to-end table against the runs' own evaluations.
+7. The run report: every section, a rendered frame, attention rows and bias terms.
 """
 import csv
 import dataclasses
