@@ -33,8 +33,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 
-# mujoco picks its OpenGL backend when it is first imported: without a display, offscreen rendering
-# (the run report) uses EGL (set MUJOCO_GL=osmesa before running for software rendering instead)
+# mujoco picks its OpenGL backend on import: without a display, render offscreen with EGL (or osmesa)
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")
 

@@ -274,26 +274,23 @@ class CompositeBias(nn.Module):
         self.alpha_serial = nn.Parameter(torch.tensor(cfg.serial_prior))
         self.alpha_synergy = nn.Parameter(torch.tensor(cfg.synergy_prior))
 
-    def anatomical_coefficients(self):
-        """Per-head weights (H,) of the serial and the synergy mask: lambda_anat[h] * alpha for the
-        specialised heads, 0 for the others."""
-        H, zeros = self.n_heads, self.lambda_anatomical.new_zeros
+    def static_terms(self):
+        """The static terms in extended node space, each (H, N+1, N+1): spatial, static edge,
+        anatomical (lambda_anat[h] * alpha on the serial / synergy heads only) and [POL]."""
+        g, H, zeros = self.graph, self.n_heads, self.lambda_anatomical.new_zeros
         serial = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial, zeros(H - self.n_serial)])
         synergy = torch.cat([zeros(self.n_serial), self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
-                             zeros(H - self.n_serial - self.n_synergy)])
-        return serial, synergy
+                             zeros(H - self.n_serial - self.n_synergy)])   # (H,) each
+        def extend(node_bias):                                              # (H, N, N) -> (H, N+1, N+1)
+            return F.pad(node_bias, (0, 1, 0, 1))
+        return {'spatial': extend(self.lambda_spatial * self.spatial_table[:, g.hop_distance]),
+                'edge': extend(self.lambda_edge * self.edge_table[:, g.edge_type]),
+                'anatomical': extend(serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask),
+                'pol': self.pol_bias[:, None, None] * g.pol_mask}
 
     def static_bias(self):
         """Spatial + static edge + anatomical + [POL] terms, (1, H, T+1, T+1)."""
-        g, H = self.graph, self.n_heads
-        spatial = self.spatial_table[:, g.hop_distance]                     # (H, N, N)
-        edge = self.edge_table[:, g.edge_type]                              # (H, N, N)
-        serial_coef, synergy_coef = self.anatomical_coefficients()         # (H,) each
-        node_bias = (self.lambda_spatial * spatial + self.lambda_edge * edge
-                     + serial_coef[:, None, None] * g.serial_mask
-                     + synergy_coef[:, None, None] * g.synergy_mask)       # (H, N, N)
-        node_bias = F.pad(node_bias, (0, 1, 0, 1)) + self.pol_bias[:, None, None] * g.pol_mask
-        return g.lift(node_bias).unsqueeze(0)                               # (1, H, T+1, T+1)
+        return self.graph.lift(sum(self.static_terms().values())).unsqueeze(0)
 
     def sample_channels(self, contact, pos):
         """The per-sample part has three channels, each scaled per head: contact on an
@@ -331,22 +328,13 @@ class CompositeBias(nn.Module):
     def terms(self, contact, pos):
         """The bias split into the paper's four terms plus the [POL] scalar, each (B, H, T', T'),
         summing to forward(contact, pos): for inspection (reports, tests), not for training."""
-        g, H = self.graph, self.n_heads
-        B = pos.shape[0]
-        def lifted(node_bias):                                               # (H, N, N) -> (1, H, T', T')
-            return g.lift(F.pad(node_bias, (0, 1, 0, 1))).unsqueeze(0)
+        B, H = pos.shape[0], self.n_heads
+        out = {k: self.graph.lift(v).unsqueeze(0) for k, v in self.static_terms().items()}   # (1, H, T', T')
         channels, coef = self.sample_channels(contact, pos)                  # (B, 3, T', T'), (H, 3)
         per_sample = coef[None, :, :, None, None] * channels[:, None]        # (B, H, 3, T', T')
-        serial, synergy = self.anatomical_coefficients()
-        anatomical = serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask
-        static_edge = lifted(self.lambda_edge * self.edge_table[:, g.edge_type])
-        pol = g.lift(self.pol_bias[:, None, None] * g.pol_mask).unsqueeze(0)
-        out = {'spatial': lifted(self.lambda_spatial * self.spatial_table[:, g.hop_distance]),
-               'edge': static_edge + per_sample[:, :, 0] + per_sample[:, :, 1],
-               'geometric': per_sample[:, :, 2],
-               'anatomical': lifted(anatomical),
-               'pol': pol}
-        return {k: v.expand(B, H, -1, -1) for k, v in out.items()}
+        out['edge'] = out['edge'] + per_sample[:, :, 0] + per_sample[:, :, 1]   # contact on tau 0 / tau 1 pairs
+        out['geometric'] = per_sample[:, :, 2]
+        return {k: out[k].expand(B, H, -1, -1) for k in ('spatial', 'edge', 'geometric', 'anatomical', 'pol')}
 
 
 class BiasParts(NamedTuple):

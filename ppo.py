@@ -195,10 +195,9 @@ def make_learner(args, env):
     bias = list(policy.bias.parameters()) if getattr(policy, "bias", None) is not None else []
     bias_ids = {id(p) for p in bias}
     others = [p for p in policy.parameters() if id(p) not in bias_ids]
-    groups = [{"params": others, "lr_scale": 1.0}] + ([{"params": bias, "lr_scale": args.bias_lr_scale}] if bias else [])
-    optimizer = torch.optim.Adam(groups, lr=args.lr, eps=1e-5)
-    set_lr(optimizer, {}, args.lr)
-    return policy, ValueNorm().to(device), optimizer
+    scales = [1.0] + ([args.bias_lr_scale] if bias else [])            # the bias parameters' own group
+    groups = [{"params": ps, "lr_scale": k, "lr": args.lr * k} for ps, k in zip((others, bias), scales)]
+    return policy, ValueNorm().to(device), torch.optim.Adam(groups, lr=args.lr, eps=1e-5)
 
 
 class ValueNorm(physgraph.RunningNorm):
@@ -835,21 +834,11 @@ def task_label(task):
     return os.path.splitext(os.path.basename(task))[0] if task.endswith(".npz") else task
 
 
-def list_tasks():
-    """The task table: tool, object, duration, and which task a zero-shot variant is evaluated from."""
-    lines = [f"{'task':18s} {'tool':10s} {'object':12s} {'duration':>8s}  {'zero-shot of':14s} description"]
-    for name in tasks.names():
-        t = tasks.get(name)
-        lines.append(f"{name:18s} {t.tool_name:10s} {t.object_name:12s} {t.duration:7.1f}s  {t.zero_shot_of or '-':14s} "
-                     f"{t.description}")
-    return "\n".join(lines)
-
-
 def main(argv=None):
     try:
         args, explicit = parse_args(argv)
         if args.list_tasks:
-            print(list_tasks())
+            print(tasks.table())
             return 0
         validate(args)
         torch.set_num_threads(args.threads)

@@ -143,3 +143,13 @@ from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, dem
 from tasks._reference import (MAX_PENETRATION, RECIPES, SOURCE_HAND, Grasp, demonstration_reference,  # noqa: E402
                               load_reference, retarget_reference, synthesise_reference)
 from tasks._reference_file import REFERENCE_FILE_SCHEMA, reference_from_file, save_reference_file  # noqa: E402
+
+
+def table():
+    """The task table: tool, object, duration, and which task a zero-shot variant is evaluated from."""
+    lines = [f"{'task':18s} {'tool':10s} {'object':12s} {'duration':>8s}  {'zero-shot of':14s} description"]
+    for name in names():
+        t = get(name)
+        lines.append(f"{name:18s} {t.tool_name:10s} {t.object_name:12s} {t.duration:7.1f}s  {t.zero_shot_of or '-':14s} "
+                     f"{t.description}")
+    return "\n".join(lines)
