@@ -47,6 +47,7 @@ import physgraph
 import tasks
 
 POLICIES = ("physgraph", "nobias", "mlp")
+PRECISIONS = ("bf16", "fp32")
 
 
 @dataclass
@@ -56,6 +57,7 @@ class Args:
     reference: str = field(default="demonstration", metadata={"help": "reference recipe: demonstration (capture-like errors) | clean"})
     policy: str = field(default="physgraph", metadata={"help": "physgraph | nobias | mlp"})
     preset: str = field(default="cpu", metadata={"help": "PhysGraph size preset: cpu | paper"})
+    precision: str = field(default="fp32", metadata={"help": "PhysGraph tokenizer and transformer matmuls on the CPU: bf16 (autocast) | fp32"})
     envs: int = field(default=64, metadata={"help": "number of parallel environments"})
     steps: int = field(default=0, metadata={"help": "env steps of the whole run (0: limited by --minutes only)"})
     minutes: float = field(default=12.0, metadata={"help": "training minutes of the whole run, before the final evaluation (0: limited by --steps only)"})
@@ -157,7 +159,7 @@ def validate(args):
         raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
     for kind, value, valid in (("hand", args.hand, envlib.HANDS), ("reference", args.reference, tasks.RECIPES),
                                ("policy", args.policy, POLICIES), ("preset", args.preset, physgraph.PRESETS),
-                               ("device", args.device, ("cpu", "cuda"))):
+                               ("precision", args.precision, PRECISIONS), ("device", args.device, ("cpu", "cuda"))):
         check_choice(kind, value, valid)
     for name, (low, high, what) in FLAG_RANGES.items():
         value, flag = getattr(args, name), f"--{name.replace('_', '-')}"
@@ -177,21 +179,23 @@ def validate(args):
 # ---------------------------------------------------------------------------------------------
 # Policies
 
-def make_policy(name, env, preset=None, log_std_init=Args.log_std_init):
+def make_policy(name, env, preset=None, log_std_init=Args.log_std_init, precision=Args.precision):
     """A module whose forward(obs) gives (mean, log_std, value) for env's observations."""
     check_choice("policy", name, POLICIES)
     if name == "mlp":
         return physgraph.MLPPolicy(env.flat_dim, env.num_actions, log_std_init=log_std_init)
     preset = preset or "cpu"
     check_choice("preset", preset, physgraph.PRESETS)
-    cfg = dataclasses.replace(physgraph.PRESETS[preset], use_bias=(name == "physgraph"), log_std_init=log_std_init)
+    check_choice("precision", precision, PRECISIONS)
+    cfg = dataclasses.replace(physgraph.PRESETS[preset], use_bias=(name == "physgraph"), log_std_init=log_std_init,
+                              bf16=(precision == "bf16"))
     return physgraph.PhysGraphPolicy(env.graph, env.num_actions, cfg)
 
 
 def make_learner(args, env):
     """The policy of args, its value normaliser and its optimiser, on args.device."""
     device = torch.device(args.device)
-    policy = make_policy(args.policy, env, args.preset, args.log_std_init).to(device)
+    policy = make_policy(args.policy, env, args.preset, args.log_std_init, args.precision).to(device)
     bias = list(policy.bias.parameters()) if getattr(policy, "bias", None) is not None else []
     bias_ids = {id(p) for p in bias}
     others = [p for p in policy.parameters() if id(p) not in bias_ids]
@@ -788,7 +792,7 @@ def load_for_eval(path, args, explicit=()):
     validate(saved)
     env = open_env(saved.task, saved.hand, saved.reference, num_envs=1)
     check_compatible(ckpt, saved, env, path, other_task_ok="task" in explicit)
-    policy = make_policy(saved.policy, env, saved.preset)
+    policy = make_policy(saved.policy, env, saved.preset, precision=saved.precision)
     policy.load_state_dict(ckpt["policy"])
     return policy.to(torch.device(args.device)).eval(), saved, env
 
