@@ -49,31 +49,40 @@ def _median_spread(values):
 
 def bench_env(num_envs=64, steps=60, repeats=5, reference=ppo.Args.reference):
     """Env.step (physics, contacts made current, observations, reward, resets) vs raw Batch.step
-    of the same batch: the raw run restores the same starting state and replays the same
-    controls with plain `step(nstep=SUBSTEPS)`, so both simulate the same scenes."""
+    of the same batch: the raw run restores the same starting state, replays the same controls
+    with plain `step(nstep=SUBSTEPS)` and repeats the env's resets with the MuJoCo calls a reset
+    needs (batch.reset of those rows, their recorded start state, batch.forward of those rows),
+    so both simulate the same scenes and the ratio is the cost of the env's own code."""
     e = envlib.Env("spread_bread", "artimano", num_envs=num_envs, seed=0, reference=reference)
     e.reset()
     rng = np.random.default_rng(0)
     state_fields = [f for f in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "time")]
     bound = {f: e.batch.bind(f) for f in state_fields}
-    ratios, env_rates, raw_rates = [], [], []
+    ratios, env_rates, raw_rates, reset_counts = [], [], [], []
     for _ in range(repeats):
         snapshot = {f: v.copy() for f, v in bound.items()}
         actions = torch.as_tensor(rng.uniform(-0.3, 0.3, (steps, num_envs, e.num_actions)), dtype=torch.float32)
-        controls = []
+        controls, resets = [], []     # per step: the controls applied; the rows reset and their start state
         t0 = time.perf_counter()
         for k in range(steps):
-            e.step(actions[k])
+            info = e.step(actions[k])[4]
             controls.append(e._ctrl.copy())
+            ids = info["episode"]["env_ids"] if "episode" in info else None
+            resets.append(None if ids is None else (ids, bound["qpos"][ids].copy(), bound["qvel"][ids].copy()))
         env_rate = steps * num_envs / (time.perf_counter() - t0)
         after = {f: v.copy() for f, v in bound.items()}
         for f, v in snapshot.items():
             bound[f][:] = v
         e.batch.forward()
         t0 = time.perf_counter()
-        for ctrl in controls:
+        for ctrl, reset in zip(controls, resets):
             bound["ctrl"][:] = ctrl
             e.batch.step(nstep=envlib.SUBSTEPS)
+            if reset is not None:
+                ids, qpos, qvel = reset
+                e.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+                bound["qpos"][ids], bound["qvel"][ids] = qpos, qvel
+                e.batch.forward(ids)
         raw_rate = steps * num_envs / (time.perf_counter() - t0)
         for f, v in after.items():  # continue the env from where it was
             bound[f][:] = v
@@ -81,8 +90,10 @@ def bench_env(num_envs=64, steps=60, repeats=5, reference=ppo.Args.reference):
         ratios.append(env_rate / raw_rate)
         env_rates.append(env_rate)
         raw_rates.append(raw_rate)
+        reset_counts.append(sum(len(r[0]) for r in resets if r is not None))
     ratio, spread = _median_spread(ratios)
     print(f"env_envs: {num_envs}")
+    print(f"env_resets_per_step: {statistics.median(reset_counts) / steps:.2f}")
     print(f"env_steps_per_s: {statistics.median(env_rates):.0f}")
     print(f"raw_steps_per_s: {statistics.median(raw_rates):.0f}")
     print(f"env_vs_raw: {ratio:.3f}")
@@ -184,11 +195,13 @@ class TimedEnv:
         return out
 
 
-def bench_train(policy_name, preset="cpu", iterations=3, task="spread_bread", reference=ppo.Args.reference):
+def bench_train(policy_name, preset="cpu", iterations=3, task="spread_bread", reference=ppo.Args.reference,
+                precision=ppo.Args.precision, epochs=ppo.Args.epochs):
     """A few iterations of ppo.py's own training loop at its default flags (after one warm-up
     iteration), split into rollout physics, rollout inference, advantages and update; then, on
     the same env, Env.step alone for as many steps."""
-    args = ppo.Args(task=task, policy=policy_name, preset=preset, reference=reference)
+    args = ppo.Args(task=task, policy=policy_name, preset=preset, reference=reference, precision=precision,
+                    epochs=epochs)
     e = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=0, nthread=args.physics_threads,
                    reference=reference)
     timed = TimedEnv(e)
@@ -1512,6 +1525,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--preset", default="cpu", help="PhysGraph preset for `policy`")
     parser.add_argument("--reference", default=ppo.Args.reference, help="reference recipe for `env` and `train`")
+    parser.add_argument("--precision", default=ppo.Args.precision, choices=ppo.PRECISIONS, help="PhysGraph precision for `train`")
+    parser.add_argument("--epochs", type=int, default=ppo.Args.epochs, help="PPO epochs for `train`")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.what in ("env", "all"):
@@ -1521,8 +1536,10 @@ def main(argv=None):
     if args.what in ("policy", "all"):
         bench_policy(preset=args.preset)
     if args.what in ("train", "all"):
+        print(f"train_precision: {args.precision}")
+        print(f"train_epochs: {args.epochs}")
         for name, preset in (("physgraph", "cpu"), ("nobias", "cpu"), ("mlp", "cpu"), ("physgraph", "paper")):
-            bench_train(name, preset, reference=args.reference)
+            bench_train(name, preset, reference=args.reference, precision=args.precision, epochs=args.epochs)
     if args.what == "bias":
         if not args.checkpoint:
             parser.error("bias needs a checkpoint: python bench.py bias runs/RUN/checkpoint.pt")

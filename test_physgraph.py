@@ -411,6 +411,17 @@ def test_bf16_stays_close_and_trains_every_parameter():
     assert backward_all(fast, obs) == []
 
 
+def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path):
+    """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision."""
+    for precision in ppo.PRECISIONS:
+        out = str(tmp_path / precision)
+        assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
+                                "--out", out]) == 0
+        args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
+        policy, saved, _ = ppo.load_for_eval(args.eval, args)
+        assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
+
+
 def test_running_norm_matches_numpy():
     rng = np.random.default_rng(0)
     batches = [rng.normal(3.0, 2.0, size=(n, 4, 3)) for n in (5, 17, 1, 40)]
@@ -1254,6 +1265,7 @@ def test_eval_prints_the_table(tiny_run, capsys):
     (["--task", "/nonexistent/ref.npz"], "reference file not found: /nonexistent/ref.npz"),
     (["--hand", "robotiq"], "unknown hand 'robotiq'; valid hands: artimano"),
     (["--policy", "lstm"], "unknown policy 'lstm'; valid policies: physgraph, nobias, mlp"),
+    (["--precision", "fp16"], "unknown precision 'fp16'; valid precisions: bf16, fp32"),
     (["--eval", "/nonexistent/checkpoint.pt"], "checkpoint not found: /nonexistent/checkpoint.pt"),
     (["--envs", "many"], "argument --envs: invalid int value: 'many'"),
     (["--bogus"], "unrecognized arguments: --bogus"),
