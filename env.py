@@ -219,7 +219,7 @@ class Env:
 
     def __init__(self, task="spread_bread", hand="artimano", num_envs=64, seed=0, device="cpu",
                  random_start=True, nthread=None, reward_config=None, reference="demonstration",
-                 start_perturbation=False):
+                 start_perturbation=False, frame0_share=0.0):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if reference not in tasks.RECIPES:
@@ -232,9 +232,11 @@ class Env:
         self.hand, self.num_envs, self.device = hand, num_envs, torch.device(device)
         self.random_start = random_start  # start episodes at random reference frames (else frame 0)
         self.start_perturbation = start_perturbation  # episodes starting at frame 0 start perturbed
+        self.frame0_share = frame0_share  # with random_start: this share of resets starts at frame 0 instead
         self.reward_config = reward_config or RewardConfig()
         self.rng = np.random.default_rng(seed)
         self.start_rng = np.random.default_rng((seed, 1))  # its own stream: random starts stay as without it
+        self.frame0_rng = np.random.default_rng((seed, 2))  # the same for the frame-0 share
         self.model = build_model(self.task, hand)
         self.graph = derive_graph(self.model, self.task)
         self.token_dim = max(self.graph["token_dim"])
@@ -411,6 +413,8 @@ class Env:
         n = len(ids)
         last = max(1, int(0.98 * (self.num_frames - 1)))
         start = self.rng.integers(0, last, n) if self.random_start else np.zeros(n, dtype=np.int64)
+        if self.random_start and self.frame0_share > 0:
+            start[self.frame0_rng.random(n) < self.frame0_share] = 0
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos = np.tile(self.model.qpos0, (n, 1))
         for hj in self.hjs:

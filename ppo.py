@@ -68,6 +68,7 @@ class Args:
     eval: str = field(default="", metadata={"help": "checkpoint to evaluate (prints the table and exits)"})
     play: str = field(default="", metadata={"help": "checkpoint to watch in the MuJoCo viewer"})
     report: str = field(default="", metadata={"help": "run folder: write its report.html (curves, table, attention, rendered episode) and exit"})
+    frame0_share: float = field(default=0.0, metadata={"help": "share of training episodes that start at perturbed frame 0 (the evaluation's headline start), the rest at random frames"})
     horizon: int = field(default=32, metadata={"help": "rollout steps per env per iteration"})
     epochs: int = field(default=4, metadata={"help": "PPO epochs over each rollout"})
     minibatch: int = field(default=512, metadata={"help": "samples per gradient step (at most envs x horizon)"})
@@ -124,6 +125,7 @@ FLAG_RANGES = {
     "seed": (0, None, "a seed"),
     "horizon": (1, None, "a number of rollout steps"),
     "epochs": (1, None, "a number of epochs"),
+    "frame0_share": (0.0, 1.0, "a share"),
     "minibatch": (2, None, "a number of samples"),
     "lr": (0.0, None, "a learning rate"),
     "lr_max": (0.0, None, "a learning rate"),
@@ -690,7 +692,8 @@ def train(args):
     run_dir = args.resume or args.out or os.path.join("runs", f"{task_label(args.task)}_{args.policy}")
     resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt")) if args.resume else None
     env = open_env(args.task, args.hand, args.reference, num_envs=args.envs, seed=args.seed + comm.rank,
-                   nthread=args.physics_threads)
+                   nthread=args.physics_threads, start_perturbation=args.frame0_share > 0,
+                   frame0_share=args.frame0_share)
     if comm.main:
         os.makedirs(run_dir, exist_ok=True)  # after the env, so that a bad reference file leaves no folder
     device = torch.device(f"cuda:{comm.local_rank}" if args.device == "cuda" else args.device)

@@ -51,6 +51,7 @@ class Task:
     zero_shot_of: str = ""  # for a zero-shot variant: the task whose trained policy it evaluates
     tool_joints: Tuple[str, ...] = ()  # hinges inside an articulated tool (unactuated); motion adds tool_joint (K, R)
     grasp_at: Tuple[float, ...] = ()  # first tool joint's angles at which the right grasp is closed (interpolated)
+    capture_error_scale: float = 1.0  # the demonstration recipe's error magnitudes x this (per task, chosen by measurement)
 
 
 def names():

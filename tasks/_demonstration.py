@@ -72,6 +72,11 @@ class DemonstrationErrors:
     finger_offset: float = 0.08  # constant offset per finger joint (retargeting)
     smoothing: float = 0.3  # sigma of the Gaussian low-pass kernel
 
+    def scaled(self, scale):
+        """The same errors with every magnitude (not the smoothing) times scale."""
+        return DemonstrationErrors(self.wrist_pos * scale, self.wrist_rot * scale, self.finger * scale,
+                                   self.finger_offset * scale, self.smoothing)
+
 
 DEMONSTRATION_ERRORS = DemonstrationErrors()
 
@@ -100,7 +105,9 @@ def rotvec_to_mat(v):
 
 def demonstration_errors(model, task, hand, frames, errors=DEMONSTRATION_ERRORS):
     """The errors added to a clean reference: {side: (wrist position (K, 3), wrist rotation
-    vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from task (and hand)."""
+    vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from task (and hand),
+    at `errors` times the task's capture_error_scale."""
+    errors = errors.scaled(task.capture_error_scale)
     sigma = errors.smoothing * tasks.FPS
     out = {}
     for side in hands.SIDES:
