@@ -715,6 +715,26 @@ def test_demonstration_replay_fails_early_from_perturbed_starts():
         envlib.Env("cut_bread", reference="noisy")
 
 
+def test_frame0_share_starts_that_share_of_training_episodes_at_perturbed_frame0():
+    """With random starts, frame0_share of the resets start at frame 0 (perturbed, as the evaluation's
+    headline start), the rest at random frames; 0 keeps the random starts as they were."""
+    def reset(**kwargs):
+        e = envlib.Env("cut_bread", "artimano", num_envs=64, seed=2, nthread=1, **kwargs)
+        return e, e.reset()
+    plain, _ = reset()
+    same, _ = reset(start_perturbation=True)                              # share 0: the same random frames
+    assert np.array_equal(plain.frame, same.frame) and (plain.frame > 0).mean() > 0.95
+    e, obs = reset(start_perturbation=True, frame0_share=0.5)
+    at0 = e.frame == 0
+    assert 20 <= at0.sum() <= 44 and np.array_equal(e.frame[~at0], plain.frame[~at0])
+    pos = obs["pos"].numpy()[at0]
+    assert np.abs(pos[0] - pos[1]).max() > 1e-4                          # perturbed: no two starts alike
+    all0, _ = reset(frame0_share=1.0)
+    assert (all0.frame == 0).all()
+    ppo_args, _ = ppo.parse_args(["--frame0-share", "0.25"])
+    assert ppo_args.frame0_share == 0.25
+
+
 def test_perturbed_starts_move_each_part_with_its_palm():
     """Frame-0 start perturbations (clean cut_bread, 16 envs) move each palm by millimetres and its
     held part with it: the part's pose in the palm changes only by the small START_PART_* offsets,
