@@ -489,7 +489,7 @@ class SelfAttention(nn.Module):
             logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])     # (B, H, T', T')
             if bias is not None:
                 logits = logits + bias.full()
-            attention = logits.softmax(-1)
+            attention = logits.float().softmax(-1)                           # fp32, as in the fused path
             y = (attention @ v).transpose(1, 2).reshape(B, Tp, d)
         else:
             q, k, v = qkv.permute(2, 0, 3, 1, 4)                            # each (B, H, T', dh)

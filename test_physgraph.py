@@ -1134,7 +1134,7 @@ def _updates(comm, rows, envs, S, iterations, out):
     env = envlib.Env("spread_bread", "artimano", num_envs=envs, seed=0)
     rollout = _rows(_synthetic_rollout(env, S, seed=3), rows)
     n = rollout.reward.numel()
-    args = ppo.Args(minibatch=n, epochs=2, steps=10 ** 6, minutes=0)
+    args = ppo.Args(minibatch=n, epochs=2, steps=10 ** 6, minutes=0, precision="fp32")  # fp32: pooling to float tolerance
     torch.manual_seed(0)
     policy, value_norm, optimizer = ppo.make_learner(args, env)
     state = ppo.fresh_state(args)
