@@ -642,12 +642,18 @@ def test_demonstration_errors_have_the_documented_magnitudes():
     (frame-to-frame steps a small part of it), finger targets off the true grasp by noise and
     offsets of the documented stds, and a grasp with some fingertips inside the part and some off
     its surface. All measured on the references themselves (palm poses, PD targets)."""
-    task, errors = tasks.get("spread_bread"), tasks.DEMONSTRATION_ERRORS
+    task, errors = tasks.get("cut_bread"), tasks.DEMONSTRATION_ERRORS   # a task at capture_error_scale 1
+    assert task.capture_error_scale == 1.0
     clean, demo = tasks.load_reference(task, "artimano", "clean"), tasks.load_reference(task, "artimano")
     model = tasks.scene_spec(task, "artimano").compile()
     palm = hands.hand_link_names(model).index("rh_palm")
     d_pos = demo["link_pos"][:, palm] - clean["link_pos"][:, palm]  # (K, 3)
     np.testing.assert_allclose(d_pos.std(0), errors.wrist_pos, rtol=1e-6)
+    half = tasks.get("spread_bread")                                   # a task's own scale applies
+    assert half.capture_error_scale == 0.5
+    d_half = (tasks.load_reference(half, "artimano")["link_pos"][:, palm]
+              - tasks.load_reference(half, "artimano", "clean")["link_pos"][:, palm])
+    np.testing.assert_allclose(d_half.std(0), 0.5 * errors.wrist_pos, rtol=1e-6)
     turn = tasks.rot_angle(demo["link_mat"][:, palm], clean["link_mat"][:, palm])  # (K,) |rotation vector|
     assert np.sqrt((turn ** 2).mean()) == pytest.approx(errors.wrist_rot * np.sqrt(3), rel=1e-4)
     assert np.diff(d_pos, axis=0).std() < 0.1 * errors.wrist_pos  # low-pass: no frame-to-frame jitter

@@ -70,4 +70,10 @@ TASK = Task(
     description="spoon in the right hand spreads across bread steadied by the left hand",
     tool_xml=TOOL_XML, object_xml=OBJECT_XML, tool_name="spoon", object_name="bread",
     duration=DURATION, tool_in_palm=TOOL_IN_PALM, object_in_palm=OBJECT_IN_PALM, motion=motion,
+    # Measured (ArtiMANO, 229,376 env steps, PhysGraph, half the training episodes from perturbed
+    # frame 0, seeds 0 and 1): at the full capture errors nothing is learnt from frame 0 (the rolling
+    # handle turns out of the grip at 2.7 s, replay and policy alike); at half of them the
+    # zero-action replay still fails from every perturbed frame-0 start (part_rot at 2.9 s) and
+    # the policy learns to hold the roll (README, "Training from frame 0").
+    capture_error_scale=0.5,
 )
