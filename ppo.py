@@ -10,7 +10,9 @@
     python ppo.py --task my_reference.npz                       # train on a reference file (README)
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
 
-One loop, top to bottom, one small function per stage:
+Training episodes start at perturbed frame 0 (the evaluation's headline start) with probability
+--frame0-share (0.5), else at a random reference frame. One loop, top to bottom, one small
+function per stage:
   collect_rollout  S steps of every env into preallocated (S, B) storage; truncated episodes get
                    gamma * V(true final observation) added to their last reward, terminated ones not
   compute_gae      advantages and returns from the stored values
