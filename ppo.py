@@ -344,13 +344,20 @@ def restore(ckpt, policy, value_norm, optimizer, env):
     env.rng.bit_generator.state = ckpt["rng"]["env"]
 
 
+# what a checkpoint written before these flags existed ran with (so --eval and --resume keep it)
+UNRECORDED_ARGS = {"precision": "fp32", "frame0_share": 0.0}
+
+
 def load_checkpoint(path):
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # a truncated or foreign file
         raise UsageError(f"cannot read checkpoint {path}: {exc}") from None
+    if isinstance(ckpt, dict) and isinstance(ckpt.get("args"), dict):
+        ckpt["args"] = {**UNRECORDED_ARGS, **ckpt["args"]}
+    return ckpt
 
 
 def node_structure(meta):

@@ -420,6 +420,15 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path):
         args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
         policy, saved, _ = ppo.load_for_eval(args.eval, args)
         assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
+    # a checkpoint from before the flags ran in fp32 from random starts only: it says so when loaded
+    path = os.path.join(out, "checkpoint.pt")
+    ckpt = torch.load(path, weights_only=False)
+    for key in ("precision", "frame0_share"):
+        del ckpt["args"][key]
+    torch.save(ckpt, path)
+    args, _ = ppo.parse_args(["--eval", path])
+    policy, saved, _ = ppo.load_for_eval(args.eval, args)
+    assert saved.precision == "fp32" and not policy.cfg.bf16 and saved.frame0_share == 0.0
 
 
 def test_running_norm_matches_numpy():
