@@ -203,7 +203,7 @@ def bench_train(policy_name, preset="cpu", iterations=3, task="spread_bread", re
     args = ppo.Args(task=task, policy=policy_name, preset=preset, reference=reference, precision=precision,
                     epochs=epochs)
     e = envlib.Env(args.task, args.hand, num_envs=args.envs, seed=0, nthread=args.physics_threads,
-                   reference=reference)
+                   reference=reference, start_perturbation=args.frame0_share > 0, frame0_share=args.frame0_share)
     timed = TimedEnv(e)
     policy, value_norm, optimizer = ppo.make_learner(args, e)
     state, episodes = ppo.fresh_state(args), {"length": [], "success": []}
