@@ -359,7 +359,7 @@ def measure_biases(trained, args, env, envs=16, steps=96):
     same seed and config (the initialisation, with the trained observation normaliser), both over
     the trained policy's rollout: {'samples': n, 'init': {...}, 'trained': {...}}."""
     torch.manual_seed(args.seed)
-    fresh = ppo.make_policy(args.policy, env, args.preset).eval()
+    fresh = ppo.make_policy(args.policy, env, args.preset, precision=args.precision).eval()
     fresh.token_norm.load_state_dict(trained.token_norm.state_dict())    # same input statistics
     obs = collect_observations(trained, args, envs, steps)
     out = {"samples": len(obs["tokens"])}
@@ -545,6 +545,7 @@ QUICK = {"seeds": "0", "steps": 40960, "out": "runs/table_quick"}   # --quick: a
 HERE = os.path.dirname(os.path.abspath(__file__))
 RUN_IDENTITY = ("task", "hand", "reference", "policy", "preset", "seed")   # in evaluation.json and checkpoint.pt
 RUN_BUDGET = ("envs", "steps", "minutes")      # in checkpoint.pt: a run with another budget cannot go on
+RUN_TRAINING = ("precision", "frame0_share")    # in checkpoint.pt: how it trains (older checkpoints: fp32, 0)
 TABLE_SETS = ("task", "hand", "policy", "seed", "reference", "envs", "steps", "minutes", "eval_episodes", "out",
               "threads", "physics_threads", "resume", "eval", "play", "report", "list_tasks", "no_eval")   # not after `--`
 POLL_SECONDS = 1.0            # how often the launcher looks at its running trainings
@@ -730,7 +731,7 @@ def run_status(run, cfg):
         check_same_run(run_dir, evaluation, want, RUN_IDENTITY)
     if os.path.isfile(ckpt_path):
         extra = tuple(sorted(ppo.parse_args(cfg.ppo_flags)[1]))    # the extra ppo.py flags must match too
-        check_same_run(run_dir, ppo.load_checkpoint(ckpt_path)["args"], want, RUN_IDENTITY + RUN_BUDGET + extra)
+        check_same_run(run_dir, ppo.load_checkpoint(ckpt_path)["args"], want, RUN_IDENTITY + RUN_BUDGET + RUN_TRAINING + extra)
     if is_finished(evaluation, read_progress(run_dir), run, cfg):
         return "finished"
     return "resume" if os.path.isfile(ckpt_path) else "new"

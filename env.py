@@ -222,6 +222,8 @@ class Env:
                  start_perturbation=False, frame0_share=0.0):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if not 0.0 <= frame0_share <= 1.0:
+            raise ValueError(f"frame0_share must be from 0 to 1, got {frame0_share}")
         if reference not in tasks.RECIPES:
             raise ValueError(f"unknown reference '{reference}'; valid references: {', '.join(tasks.RECIPES)}")
         if isinstance(task, str) and task.endswith(".npz"):  # a file is a demonstration, taken as it is

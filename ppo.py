@@ -183,7 +183,7 @@ def validate(args):
 # ---------------------------------------------------------------------------------------------
 # Policies
 
-def make_policy(name, env, preset=None, log_std_init=Args.log_std_init, precision=Args.precision):
+def make_policy(name, env, preset=None, log_std_init=Args.log_std_init, precision="fp32"):
     """A module whose forward(obs) gives (mean, log_std, value) for env's observations."""
     check_choice("policy", name, POLICIES)
     if name == "mlp":
@@ -325,7 +325,8 @@ def run_meta(args, env):
 def save_checkpoint(path, policy, value_norm, optimizer, state, args, env):
     payload = {"policy": policy.state_dict(), "value_norm": value_norm.state_dict(),
                "optimizer": optimizer.state_dict(), "state": state, "args": dataclasses.asdict(args),
-               "meta": run_meta(args, env), "rng": {"torch": torch.get_rng_state(), "env": env.rng.bit_generator.state}}
+               "meta": run_meta(args, env), "rng": {"torch": torch.get_rng_state(), "env": env.rng.bit_generator.state,
+                       "env_start": env.start_rng.bit_generator.state, "env_frame0": env.frame0_rng.bit_generator.state}}
     tmp = f"{path}.tmp"
     torch.save(payload, tmp)
     os.replace(tmp, path)  # atomic: a crash never leaves a half-written checkpoint
@@ -342,6 +343,9 @@ def restore(ckpt, policy, value_norm, optimizer, env):
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     env.rng.bit_generator.state = ckpt["rng"]["env"]
+    if "env_frame0" in ckpt["rng"]:   # start perturbations and the frame-0 share (older checkpoints: not kept)
+        env.start_rng.bit_generator.state = ckpt["rng"]["env_start"]
+        env.frame0_rng.bit_generator.state = ckpt["rng"]["env_frame0"]
 
 
 # what a checkpoint written before these flags existed ran with (so --eval and --resume keep it)
@@ -714,7 +718,8 @@ def train(args):
         state = {**state, **resume["state"]}
     if comm.rank > 0:  # own action noise and start frames, also when resuming with another world size
         torch.manual_seed(args.seed + 1000 * comm.rank + state["iteration"])
-        env.rng = np.random.default_rng([args.seed, comm.rank, state["iteration"]])
+        env.rng, env.start_rng, env.frame0_rng = (np.random.default_rng([args.seed, comm.rank, state["iteration"], k])
+                                                  for k in range(3))
     comm.broadcast_(policy)
     log_line = print if comm.main else (lambda *a, **k: None)
     log_line(f"run {run_dir}: task {args.task}, hand {args.hand}, policy {args.policy}"
@@ -798,7 +803,8 @@ def load_for_eval(path, args, explicit=()):
     """Policy of a checkpoint, with the run's own args; flags given explicitly (task, hand,
     policy, preset) must match the checkpoint."""
     ckpt = load_checkpoint(path)
-    overrides = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset") if k in explicit}
+    overrides = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "precision")
+                 if k in explicit}
     saved = Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
                     "eval_episodes": args.eval_episodes})
     validate(saved)
@@ -880,7 +886,7 @@ def main(argv=None):
 
 
 RESUME_OVERRIDES = ("resume", "steps", "minutes", "device", "threads", "physics_threads", "no_eval", "no_report",
-                    "eval_episodes")
+                    "eval_episodes", "precision")
 
 
 if __name__ == "__main__":

@@ -418,8 +418,9 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path):
         assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
                                 "--out", out]) == 0
         args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
-        policy, saved, _ = ppo.load_for_eval(args.eval, args)
+        policy, saved, env = ppo.load_for_eval(args.eval, args)
         assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
+        assert ppo.make_learner(saved, env)[0].cfg.bf16 == (precision == "bf16")   # what training builds
     # a checkpoint from before the flags ran in fp32 from random starts only: it says so when loaded
     path = os.path.join(out, "checkpoint.pt")
     ckpt = torch.load(path, weights_only=False)
@@ -746,6 +747,8 @@ def test_frame0_share_starts_that_share_of_training_episodes_at_perturbed_frame0
     assert np.abs(pos[0] - pos[1]).max() > 1e-4                          # perturbed: no two starts alike
     all0, _ = reset(frame0_share=1.0)
     assert (all0.frame == 0).all()
+    with pytest.raises(ValueError, match="frame0_share must be from 0 to 1"):
+        envlib.Env("cut_bread", "artimano", num_envs=1, frame0_share=1.5)
     ppo_args, _ = ppo.parse_args(["--frame0-share", "0.25"])
     assert ppo_args.frame0_share == 0.25
 
@@ -1252,7 +1255,8 @@ def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path
     for a, b in zip(saved["optimizer"]["state"].values(), again["optimizer"]["state"].values()):
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert saved["optimizer"]["param_groups"] == again["optimizer"]["param_groups"]
-    assert torch.equal(saved["rng"]["torch"], again["rng"]["torch"]) and saved["rng"]["env"] == again["rng"]["env"]
+    assert torch.equal(saved["rng"]["torch"], again["rng"]["torch"])
+    assert all(saved["rng"][k] == again["rng"][k] for k in ("env", "env_start", "env_frame0"))
     assert saved["state"] == again["state"] == result["state"]
     # the in-memory policy is the one reloaded from the checkpoint (eval uses the reloaded one)
     eval_args, _ = ppo.parse_args(["--eval", result["checkpoint"]])

@@ -50,6 +50,7 @@ paper's regime: tool errors about 1 cm before failing, 13-23 mm hand-part penetr
 that fail within seconds. Their joint-space size (0.08 rad std, 0.11 rad together) is a few mm at
 a fingertip, well under the 9-35 mm of the estimators above.
 """
+import dataclasses
 import zlib
 from dataclasses import dataclass
 
@@ -74,8 +75,8 @@ class DemonstrationErrors:
 
     def scaled(self, scale):
         """The same errors with every magnitude (not the smoothing) times scale."""
-        return DemonstrationErrors(self.wrist_pos * scale, self.wrist_rot * scale, self.finger * scale,
-                                   self.finger_offset * scale, self.smoothing)
+        return dataclasses.replace(self, wrist_pos=self.wrist_pos * scale, wrist_rot=self.wrist_rot * scale,
+                                   finger=self.finger * scale, finger_offset=self.finger_offset * scale)
 
 
 DEMONSTRATION_ERRORS = DemonstrationErrors()
