@@ -234,7 +234,7 @@ class Env:
         self.hand, self.num_envs, self.device = hand, num_envs, torch.device(device)
         self.random_start = random_start  # start episodes at random reference frames (else frame 0)
         self.start_perturbation = start_perturbation  # episodes starting at frame 0 start perturbed
-        self.frame0_share = frame0_share  # with random_start: this share of resets starts at frame 0 instead
+        self.frame0_share = frame0_share  # this share of random-start resets starts at frame 0 instead
         self.reward_config = reward_config or RewardConfig()
         self.rng = np.random.default_rng(seed)
         self.start_rng = np.random.default_rng((seed, 1))  # its own stream: random starts stay as without it
@@ -415,8 +415,7 @@ class Env:
         n = len(ids)
         last = max(1, int(0.98 * (self.num_frames - 1)))
         start = self.rng.integers(0, last, n) if self.random_start else np.zeros(n, dtype=np.int64)
-        if self.random_start and self.frame0_share > 0:
-            start[self.frame0_rng.random(n) < self.frame0_share] = 0
+        start[self.frame0_rng.random(n) < self.frame0_share] = 0  # without random starts all are 0 already
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         qpos = np.tile(self.model.qpos0, (n, 1))
         for hj in self.hjs:
