@@ -30,7 +30,9 @@ and lifted to (H, T+1, T+1); only contact and geometry are per sample. Those are
 token space first (contact bits, positions) as three channels that a per-head matmul mixes in.
 The attention (BiasedAttention) mixes the bias a batch chunk at a time, so that neither the
 (B, H, T+1, T+1) bias nor its gradient is ever stored; `return_attention=True` runs the plain
-formula instead (the tests hold the two equal).
+formula instead (the tests hold the two equal). The heads read the final [POL] token alone, so
+the last layer computes only [POL]'s query row (keys and values from every token): the same
+output for a fraction of that layer's attention and FFN.
 The priors start large enough to shape attention from the first forward (values chosen by
 measurement, README "Biases that act"): alpha_ser = alpha_syn = 3, b_edge[:, contact] = 2 above
 the other edge types, w_geo = 1 with sigma = 5 cm (a hand's scale), b_sp[h, d] = -0.3 d; lambdas
@@ -343,6 +345,10 @@ class BiasParts(NamedTuple):
     coef: torch.Tensor          # (H, 3) per-head weights of the per-sample channels
     channels: torch.Tensor      # (B, 3, T', T') contact on unconnected pairs, on bones, gated RBF
 
+    def row(self, i):
+        """(B, H, T'): the bias of query token i alone, static[:, i] + coef @ channels[:, :, i]."""
+        return self.static[:, i] + self.coef @ self.channels[:, :, i]
+
     def full(self):
         """(B, H, T', T'): coef @ channels, then the static part added in place."""
         B, _, Tp, _ = self.channels.shape
@@ -479,20 +485,29 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.proj = nn.Linear(cfg.d_model, cfg.d_model)
 
-    def forward(self, x, bias, return_attention=False):
-        """x (B, T', d), bias BiasParts or None -> (B, T', d), attention (B, H, T', T') or None."""
+    def forward(self, x, bias, return_attention=False, pol_only=False):
+        """x (B, T', d), bias BiasParts or None -> (B, T', d), attention (B, H, T', T') or None.
+        pol_only: the output of the [POL] query alone, (B, 1, d) (its keys and values from all tokens)."""
         B, Tp, d = x.shape
-        qkv = self.qkv(x).view(B, Tp, 3, self.n_heads, d // self.n_heads)
+        H, dh = self.n_heads, d // self.n_heads
         attention = None
-        if return_attention:   # the plain formula, which BiasedAttention computes fused
-            q, k, v = qkv.permute(2, 0, 3, 1, 4)                            # each (B, H, T', dh)
-            logits = q @ k.transpose(-2, -1) / math.sqrt(q.shape[-1])     # (B, H, T', T')
+        if pol_only:   # one row of the plain formula below: q of [POL] only, k and v of every token
+            w, b = self.qkv.weight, self.qkv.bias                           # rows: q, k, v
+            q = F.linear(x[:, :1], w[:d], b[:d]).view(B, 1, H, dh).transpose(1, 2)   # (B, H, 1, dh)
+            k, v = F.linear(x, w[d:], b[d:]).view(B, Tp, 2, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
+            logits = q @ k.transpose(-2, -1) / math.sqrt(dh)                # (B, H, 1, T')
+            if bias is not None:
+                logits = logits + bias.row(0)[:, :, None]
+            y = (logits.float().softmax(-1) @ v).transpose(1, 2).reshape(B, 1, d)
+        elif return_attention:   # the plain formula, which BiasedAttention computes fused
+            q, k, v = self.qkv(x).view(B, Tp, 3, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
+            logits = q @ k.transpose(-2, -1) / math.sqrt(dh)                # (B, H, T', T')
             if bias is not None:
                 logits = logits + bias.full()
             attention = logits.float().softmax(-1)                           # fp32, as in the fused path
             y = (attention @ v).transpose(1, 2).reshape(B, Tp, d)
         else:
-            q, k, v = qkv.permute(2, 0, 3, 1, 4)                            # each (B, H, T', dh)
+            q, k, v = self.qkv(x).view(B, Tp, 3, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
             y = BiasedAttention.apply(q, k, v, *(bias or (None, None, None)))
             y = y.to(x.dtype).transpose(1, 2).reshape(B, Tp, d)
         return self.proj(y), attention
@@ -508,9 +523,10 @@ class Block(nn.Module):
         self.ln_ffn = nn.LayerNorm(cfg.d_model)
         self.ffn = mlp([cfg.d_model, cfg.d_ffn, cfg.d_model], nn.GELU)
 
-    def forward(self, x, bias, return_attention=False):
-        y, attention = self.attention(self.ln_attention(x), bias, return_attention)
-        x = x + y
+    def forward(self, x, bias, return_attention=False, pol_only=False):
+        """x (B, T', d) -> (B, T', d), or (B, 1, d) for [POL] alone with pol_only."""
+        y, attention = self.attention(self.ln_attention(x), bias, return_attention, pol_only)
+        x = (x[:, :1] if pol_only else x) + y
         return x + self.ffn(self.ln_ffn(x)), attention
 
 # -----------------------------------------------------------------------------
@@ -570,8 +586,11 @@ class PhysGraphPolicy(nn.Module):
         # normaliser, bias, softmax, final LayerNorm and heads stay fp32
         with torch.autocast('cpu', torch.bfloat16, enabled=self.cfg.bf16 and features.device.type == 'cpu'):
             h = torch.cat([self.pol_token.expand(B, -1, -1), self.tokenizer(features)], 1)   # (B, T+1, d)
-            for block in self.blocks:
-                h, attention = block(h, bias, return_attention)
+            for i, block in enumerate(self.blocks):
+                # the heads read [POL] alone, so the last layer computes only its row (the same
+                # output as the full layer; the full one runs when the attention maps are asked for)
+                pol_only = i == len(self.blocks) - 1 and not return_attention
+                h, attention = block(h, bias, return_attention, pol_only)
                 attentions.append(attention)
         pol = self.ln_final(h[:, 0].float())                                # (B, d)
         out = self.action_mean(pol), self.log_std, self.value(pol).squeeze(-1)

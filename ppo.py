@@ -14,7 +14,8 @@ Training episodes start at perturbed frame 0 (the evaluation's headline start) w
 --frame0-share (0.5), else at a random reference frame. One loop, top to bottom, one small
 function per stage:
   collect_rollout  S steps of every env into preallocated (S, B) storage; truncated episodes get
-                   gamma * V(true final observation) added to their last reward, terminated ones not
+                   gamma * V(true final observation) added to their last reward (one forward over
+                   all of the rollout's final observations at its end), terminated ones not
   compute_gae      advantages and returns from the stored values
   ppo_update       clipped PPO epochs (clipped value loss on normalised returns, bounds loss,
                    gradient clipping); the learning rate follows the KL rule after each epoch
@@ -578,25 +579,30 @@ def collect_rollout(env, policy, value_norm, obs, rollout, gamma, episodes):
     """S steps of every env with sampled actions; fills `rollout`, appends finished episodes'
     lengths and successes to `episodes` and returns the observation after the last step."""
     device = rollout.action.device
+    finals = []   # (step, truncated (B,), final observations of those envs)
     for s in range(rollout.action.shape[0]):
         mean, log_std, value = policy(obs)
         action = mean + log_std.exp() * torch.randn_like(mean)
         next_obs, reward, terminated, truncated, info = env.step(action.clamp(-1, 1))
         reward, truncated = reward.to(device), truncated.to(device)
-        final_value = torch.zeros_like(reward)
-        if truncated.any():  # the value of the true final observation, not of the reset one
-            final = {k: v[truncated] for k, v in to_device(info["final_obs"], device).items()}
-            final_value[truncated] = value_norm.denormalize(policy(final)[2])
+        if truncated.any():  # the true final observation, not the reset one
+            finals.append((s, truncated, {k: v[truncated] for k, v in to_device(info["final_obs"], device).items()}))
         for key, v in obs.items():
             rollout.obs[key][s] = v
         rollout.action[s], rollout.logp[s], rollout.value[s] = action, gaussian_log_prob(mean, log_std, action), value
-        rollout.reward[s] = bootstrap_truncated(reward, truncated, final_value, gamma)
-        rollout.env_reward[s] = reward
+        rollout.reward[s] = rollout.env_reward[s] = reward
         rollout.done[s] = (terminated.to(device) | truncated).float()
         if "episode" in info:
             episodes["length"] += list(info["episode"]["length"])
             episodes["success"] += list(info["episode"]["success"])
         obs = to_device(next_obs, device)
+    if finals:   # the policy is fixed during the rollout: the final values in one forward at its end
+        final_obs = {k: torch.cat([f[2][k] for f in finals]) for k in finals[0][2]}
+        values = value_norm.denormalize(policy(final_obs)[2]).split([int(f[1].sum()) for f in finals])
+        for (s, truncated, _), value in zip(finals, values):
+            final_value = torch.zeros_like(rollout.reward[s])
+            final_value[truncated] = value
+            rollout.reward[s] = bootstrap_truncated(rollout.env_reward[s], truncated, final_value, gamma)
     return obs
 
 

@@ -1051,6 +1051,43 @@ def test_gae_of_a_three_step_rollout_with_a_truncated_and_a_terminated_env():
     assert torch.equal(ret, adv + values)
 
 
+class _TruncatingEnv:
+    """A stand-in env of 3 envs and 2-feature 'flat' observations: env 0 is truncated at step 1
+    and env 2 at steps 1 and 2 (their final observations differ from the reset ones), env 1
+    terminates at step 2. Rewards are 1 + step."""
+    truncated = torch.tensor([[False, False, False], [True, False, True], [False, False, True]])
+    terminated = torch.tensor([[False, False, False], [False, False, False], [False, True, False]])
+
+    def __init__(self):
+        self.s = 0
+
+    def step(self, actions):
+        s, self.s = self.s, self.s + 1
+        obs = {"flat": torch.full((3, 2), float(s + 1))}
+        info = {"final_obs": {"flat": torch.arange(6.0).view(3, 2) + 10 * (s + 1)}}
+        return obs, torch.full((3,), 1.0 + s), self.terminated[s], self.truncated[s], info
+
+
+def test_rollout_bootstraps_each_truncated_env_on_the_value_of_its_own_final_observation():
+    """collect_rollout values all final observations in one forward at the end of the rollout:
+    each truncated row gets gamma * V(its final observation), every other row its env reward."""
+    torch.manual_seed(0)
+    gamma, env = 0.5, _TruncatingEnv()
+    policy, value_norm = pg.MLPPolicy(2, 1), ppo.ValueNorm()
+    value_norm.update(torch.tensor([3.0, -1.0, 5.0]))                   # denormalising is not the identity
+    obs = {"flat": torch.zeros(3, 2)}
+    rollout = ppo.Rollout(obs, 3, 1, torch.device("cpu"))
+    ppo.collect_rollout(env, policy, value_norm, obs, rollout, gamma, {"length": [], "success": []})
+    expected = torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3])
+    with torch.no_grad():
+        for s, e in env.truncated.nonzero().tolist():
+            final = torch.arange(6.0).view(3, 2)[e:e + 1] + 10 * (s + 1)
+            expected[s, e] += gamma * value_norm.denormalize(policy({"flat": final})[2])[0]
+    torch.testing.assert_close(rollout.reward, expected)
+    assert torch.equal(rollout.env_reward, torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3]))
+    assert torch.equal(rollout.done, (env.truncated | env.terminated).float())
+
+
 def test_clipped_surrogate_and_clipped_value_loss_by_hand():
     clip = 0.2
     logp, old_logp = torch.tensor([math.log(1.5)]), torch.tensor([0.0])          # ratio 1.5, outside the clip
