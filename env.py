@@ -376,7 +376,6 @@ class Env:
         self.frame, self.steps = nxt, self.steps + 1
         diverged = self._diverged()
         s = self._read_sensors()
-        obs = self._observation(s)
         e = self.tracking_errors((s["pos"], s["mat"]))
         terms = self.reward_terms(e)
         reward = np.where(diverged, 0.0, np.nan_to_num(sum(terms.values()), nan=0.0))
@@ -391,15 +390,21 @@ class Env:
         term_values = self._tensor(np.stack(list(terms.values())))  # one conversion for all terms
         info = {"reward_terms": dict(zip(terms, term_values)), "failure_causes": causes,
                 "diverged": int(diverged.sum())}
-        if done.any():
-            ids = np.nonzero(done)[0]
+        if not done.any():
+            obs = self._observation(s)
+        else:
+            ids, B = np.nonzero(done)[0], self.num_envs
             info["episode"] = self._finish(ids, truncated[ids])
-            info["final_obs"] = self._tensors(obs)  # true observation of the finished envs, for bootstrapping
             self.diverged_total += int(diverged.sum())
+            s = {k: v.copy() if k in ("qpos", "qvel") else v for k, v in s.items()}  # views the reset rewrites
             self._reset_ids(ids)
-            obs = {k: v.copy() for k, v in obs.items()}  # final_obs keeps the arrays it was made from
-            for k, v in self._observation(self._read_sensors(ids)).items():
-                obs[k][ids] = v
+            # one observation of all B envs as stepped and of the n reset ones as restarted: (B + n, ...)
+            both = self._observation({k: np.concatenate([v, r]) for (k, v), r in
+                                      zip(s.items(), self._read_sensors(ids).values())})
+            info["final_obs"] = self._tensors({k: v[:B] for k, v in both.items()})  # true last obs, for bootstrapping
+            rows = np.arange(B)
+            rows[ids] = B + np.arange(len(ids))
+            obs = {k: v[rows] for k, v in both.items()}  # the reset rows' new start in place of their last obs
         return self._tensors(obs), self._tensor(reward), self._tensor(failed), self._tensor(truncated), info
 
     def _diverged(self):
