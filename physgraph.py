@@ -32,7 +32,9 @@ The attention (BiasedAttention) mixes the bias a batch chunk at a time, so that 
 (B, H, T+1, T+1) bias nor its gradient is ever stored; `return_attention=True` runs the plain
 formula instead (the tests hold the two equal). The heads read the final [POL] token alone, so
 the last layer computes only [POL]'s query row (keys and values from every token): the same
-output for a fraction of that layer's attention and FFN.
+output for a fraction of that layer's attention and FFN. [POL]'s row of the bias is its per-head
+scalar for every key (a constant shift of that row's logits), so the bias shapes every layer but
+the last: with the cpu preset's 2 layers, the first.
 The priors start large enough to shape attention from the first forward (values chosen by
 measurement, README "Biases that act"): alpha_ser = alpha_syn = 3, b_edge[:, contact] = 2 above
 the other edge types, w_geo = 1 with sigma = 5 cm (a hand's scale), b_sp[h, d] = -0.3 d; lambdas

@@ -364,6 +364,20 @@ def test_sdpa_equals_explicit_attention(use_bias):
         assert info['bias'] is None
 
 
+def test_the_pol_query_row_of_the_bias_is_one_scalar_per_head():
+    """[POL]'s row of the bias is the per-head [POL] scalar for every key, whatever the contacts
+    and positions: a constant shift of that row's logits, so in the last layer (which computes
+    [POL]'s row alone) the bias cannot change the attention; it shapes the layers before it."""
+    torch.manual_seed(0)
+    model = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    randomise_bias(model.bias)
+    obs = make_obs(3, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+    parts = model.bias.parts(obs['contact'], obs['pos'])
+    row = parts.row(0)                                                      # (B, H, T')
+    torch.testing.assert_close(row, model.bias.pol_bias[None, :, None].expand_as(row).detach())
+    torch.testing.assert_close(row, parts.full()[:, :, 0])
+
+
 def test_fused_attention_gradients_equal_the_plain_formula():
     # float64 finite differences through the chunked forward and hand-written backward
     g = torch.Generator().manual_seed(0)
