@@ -399,8 +399,8 @@ class Env:
             s = {k: v.copy() if k in ("qpos", "qvel") else v for k, v in s.items()}  # views the reset rewrites
             self._reset_ids(ids)
             # one observation of all B envs as stepped and of the n reset ones as restarted: (B + n, ...)
-            both = self._observation({k: np.concatenate([v, r]) for (k, v), r in
-                                      zip(s.items(), self._read_sensors(ids).values())})
+            restarted = self._read_sensors(ids)
+            both = self._observation({k: np.concatenate([v, restarted[k]]) for k, v in s.items()})
             info["final_obs"] = self._tensors({k: v[:B] for k, v in both.items()})  # true last obs, for bootstrapping
             rows = np.arange(B)
             rows[ids] = B + np.arange(len(ids))

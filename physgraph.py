@@ -497,10 +497,12 @@ class SelfAttention(nn.Module):
             w, b = self.qkv.weight, self.qkv.bias                           # rows: q, k, v
             q = F.linear(x[:, :1], w[:d], b[:d]).view(B, 1, H, dh).transpose(1, 2)   # (B, H, 1, dh)
             k, v = F.linear(x, w[d:], b[d:]).view(B, Tp, 2, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
-            logits = q @ k.transpose(-2, -1) / math.sqrt(dh)                # (B, H, 1, T')
-            if bias is not None:
-                logits = logits + bias.row(0)[:, :, None]
-            y = (logits.float().softmax(-1) @ v).transpose(1, 2).reshape(B, 1, d)
+            with torch.autocast('cpu', enabled=False):                      # fp32, as in BiasedAttention
+                q, k, v = q.float(), k.float(), v.float()
+                logits = q @ k.transpose(-2, -1) / math.sqrt(dh)            # (B, H, 1, T')
+                if bias is not None:
+                    logits = logits + bias.row(0)[:, :, None]
+                y = (logits.softmax(-1) @ v).to(x.dtype).transpose(1, 2).reshape(B, 1, d)
         elif return_attention:   # the plain formula, which BiasedAttention computes fused
             q, k, v = self.qkv(x).view(B, Tp, 3, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
             logits = q @ k.transpose(-2, -1) / math.sqrt(dh)                # (B, H, T', T')

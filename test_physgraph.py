@@ -378,6 +378,23 @@ def test_the_pol_query_row_of_the_bias_is_one_scalar_per_head():
     torch.testing.assert_close(row, parts.full()[:, :, 0])
 
 
+@pytest.mark.parametrize('bf16', [False, True])
+def test_last_layer_of_pol_alone_equals_the_whole_layer(bf16, monkeypatch):
+    """The last layer computes only [POL]'s row; run whole (the fused path, every layer), the
+    policy's outputs are the same, in fp32 and under bf16 autocast (that row is fp32 in both)."""
+    torch.manual_seed(0)
+    model = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, bf16=bf16))
+    randomise_bias(model.bias)
+    obs = make_obs(5, contacts=[(1, THUMB3, TOOL), (3, PALM, OBJECT)])
+    model.update_normalizer(obs)
+    mean, _, value = model(obs)
+    whole = pg.Block.forward
+    monkeypatch.setattr(pg.Block, 'forward', lambda self, x, bias, ret=False, pol_only=False: whole(self, x, bias, ret))
+    mean_whole, _, value_whole = model(obs)
+    torch.testing.assert_close(mean, mean_whole, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(value, value_whole, atol=1e-6, rtol=1e-5)
+
+
 def test_fused_attention_gradients_equal_the_plain_formula():
     # float64 finite differences through the chunked forward and hand-written backward
     g = torch.Generator().manual_seed(0)
@@ -1170,6 +1187,28 @@ def test_final_obs_holds_the_rows_before_the_reset():
     assert step < 0.02                                                     # one 60 Hz step from the last obs
     assert torch.allclose(obs["pos"], start_pos, atol=1e-6)                # the reset rows: frame 0 again
     assert (final["pos"] - obs["pos"]).norm(dim=-1).max().item() > 0.03   # far from the start
+
+
+def test_a_step_where_some_envs_reset_returns_their_restart_and_keeps_the_others():
+    """On a step where several but not all envs finish, the returned observation holds the finished envs'
+    new start (the observation of their reset state) and every other env's stepped state, and
+    final_obs holds every env's stepped state."""
+    e = envlib.Env("spread_bread", "artimano", num_envs=8, seed=0, nthread=1)
+    e.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        actions = torch.as_tensor(rng.uniform(-1, 1, (8, e.num_actions)), dtype=torch.float32)
+        obs, _, terminated, truncated, info = e.step(actions)
+        done = (terminated | truncated).numpy()
+        if 2 <= done.sum() < 8:
+            break
+    assert 2 <= done.sum() < 8, "no step where several but not all envs reset"
+    ids = np.nonzero(done)[0]
+    restart = e._tensors(e._observation(e._read_sensors(ids)))         # their reset state, observed again
+    for k, v in obs.items():
+        assert torch.equal(v[~done], info["final_obs"][k][~done]), k
+        assert torch.equal(v[ids], restart[k]), k
+        assert not torch.equal(v[ids], info["final_obs"][k][ids]) or k == "contact", k
 
 
 def _synthetic_rollout(env, S, seed):
