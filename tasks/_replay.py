@@ -1,0 +1,93 @@
+"""
+The zero-action replay report for task authors: `python env.py TASK [--hand HAND] [--save F]`.
+
+Builds a task's reference, replays it with zero actions from perturbed frame 0 and from random
+start frames in the batched env, and prints what a task author checks: penetration, contact
+timing, replay success, tool error and failure causes. Not imported by tasks/__init__.py (it
+builds on env.py, which builds on tasks/).
+"""
+
+import argparse
+
+import numpy as np
+
+import tasks
+from env import HANDS, Env
+
+
+def replay_report(task, hand="artimano", reference="demonstration", episodes=32):
+    """Build the reference and replay it with zero actions, one episode per env, from perturbed
+    frame 0 (start_perturbation) and from random start frames; returns a dict of facts."""
+    env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=reference, start_perturbation=True)
+    ref, K = env.ref, env.num_frames
+    tool, obj = env.num_links, env.num_links + 1
+    touching = np.zeros((K, episodes), bool)  # tool-object contact per step, until the first reset
+    part_err = np.full((K, episodes), np.nan)
+    alive, succeeded, part_err_cm = np.ones(episodes, bool), np.zeros(episodes, bool), np.zeros(episodes)
+    length, causes = np.full(episodes, K - 1), {}
+    env.reset()
+    zeros = np.zeros((episodes, env.num_actions))
+    for k in range(1, K):
+        obs, _, terminated, truncated, info = env.step(zeros)
+        final = info.get("final_obs", obs)  # the state before finished envs were reset
+        touching[k] = final["contact"][:, tool, obj].numpy() & alive
+        tool_pos = final["pos"][:, tool].numpy()
+        part_err[k] = np.where(alive, np.linalg.norm(tool_pos - env.ref_part_pose[k, 0, :3], axis=-1), np.nan)
+        succeeded |= truncated.numpy() & alive
+        ended = (terminated | truncated).numpy() & alive
+        for name, flags in info["failure_causes"].items():
+            causes[name] = causes.get(name, 0) + int((flags & ended & terminated.numpy()).sum())
+        if "episode" in info:  # E_t of each first episode: tool and object position error over its frames
+            ids, first = info["episode"]["env_ids"], ended[info["episode"]["env_ids"]]
+            part_err_cm[ids[first]] = info["episode"]["E_t"][first]
+        length[ended] = k
+        alive &= ~ended
+        if not alive.any():
+            break
+    contact_frames = np.nonzero(touching.any(1))[0]
+    in_contact = ref["part_dist"] <= 0
+    return {
+        "reference": env.reference, "frames": K, **tasks.penetration_report(ref), "preload": ref["preload"],
+        "reference_contact_s": float(in_contact.sum() / tasks.FPS),
+        "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
+        "replay_success_frame0_perturbed": float(succeeded.mean()),
+        "replay_success_random_start": replay_success(task, hand, reference, episodes),
+        "replay_mean_length_s": float(length.mean() / tasks.FPS), "replay_E_t_cm": float(part_err_cm.mean()),
+        "replay_first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
+        "replay_contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
+        "replay_tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), K - 1)]) * 100)
+                                        for s in (1, 2)],
+        "failure_causes": {k: v for k, v in causes.items() if v}, "diverged": env.diverged_total,
+    }
+
+
+def replay_success(task, hand, reference, episodes, seed=1234):
+    """Share of zero-action replay episodes, one per env from random start frames, that succeed."""
+    env = Env(task, hand, num_envs=episodes, seed=seed, random_start=True, nthread=1, reference=reference)
+    env.reset()
+    success = {}
+    while len(success) < episodes:
+        episode = env.step(np.zeros((episodes, env.num_actions)))[4].get("episode", {"env_ids": []})
+        for i, ok in zip(episode["env_ids"], episode.get("success", [])):
+            success.setdefault(int(i), ok)
+    return float(np.mean(list(success.values())))
+
+
+def main(argv=None):
+    """The command line of `python env.py TASK`."""
+    parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
+    parser.add_argument("task", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
+    parser.add_argument("--hand", default="artimano", help=f"hand model ({', '.join(HANDS)})")
+    parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
+    parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
+    parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
+    cli = parser.parse_args(argv)
+    try:
+        for key, value in replay_report(cli.task, cli.hand, cli.reference, cli.episodes).items():
+            print(f"{key:32s} {value}")
+        if cli.save:
+            task = tasks.get(cli.task)
+            tasks.save_reference_file(cli.save, task, cli.hand, tasks.load_reference(task, cli.hand, cli.reference))
+            print(f"reference written to {cli.save}")
+    except ValueError as e:
+        parser.exit(2, f"error: {e}\n")
