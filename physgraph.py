@@ -493,23 +493,19 @@ class SelfAttention(nn.Module):
         B, Tp, d = x.shape
         H, dh = self.n_heads, d // self.n_heads
         attention = None
-        if pol_only:   # one row of the plain formula below: q of [POL] only, k and v of every token
+        if pol_only or return_attention:   # the plain formula, which BiasedAttention computes fused
+            n = 1 if pol_only else Tp                                       # query rows: [POL] alone, or all
             w, b = self.qkv.weight, self.qkv.bias                           # rows: q, k, v
-            q = F.linear(x[:, :1], w[:d], b[:d]).view(B, 1, H, dh).transpose(1, 2)   # (B, H, 1, dh)
+            q = F.linear(x[:, :n], w[:d], b[:d]).view(B, n, H, dh).transpose(1, 2)   # (B, H, n, dh)
             k, v = F.linear(x, w[d:], b[d:]).view(B, Tp, 2, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
             with torch.autocast('cpu', enabled=False):                      # fp32, as in BiasedAttention
                 q, k, v = q.float(), k.float(), v.float()
-                logits = q @ k.transpose(-2, -1) / math.sqrt(dh)            # (B, H, 1, T')
+                logits = q @ k.transpose(-2, -1) / math.sqrt(dh)            # (B, H, n, T')
                 if bias is not None:
-                    logits = logits + bias.row(0)[:, :, None]
-                y = (logits.softmax(-1) @ v).to(x.dtype).transpose(1, 2).reshape(B, 1, d)
-        elif return_attention:   # the plain formula, which BiasedAttention computes fused
-            q, k, v = self.qkv(x).view(B, Tp, 3, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
-            logits = q @ k.transpose(-2, -1) / math.sqrt(dh)                # (B, H, T', T')
-            if bias is not None:
-                logits = logits + bias.full()
-            attention = logits.float().softmax(-1)                           # fp32, as in the fused path
-            y = (attention @ v).transpose(1, 2).reshape(B, Tp, d)
+                    logits = logits + (bias.row(0)[:, :, None] if pol_only else bias.full())
+                p = logits.softmax(-1)
+                y = (p @ v).to(x.dtype).transpose(1, 2).reshape(B, n, d)
+            attention = None if pol_only else p
         else:
             q, k, v = self.qkv(x).view(B, Tp, 3, H, dh).permute(2, 0, 3, 1, 4)   # each (B, H, T', dh)
             y = BiasedAttention.apply(q, k, v, *(bias or (None, None, None)))
