@@ -1689,29 +1689,32 @@ def test_eval_prints_the_table(tiny_run, capsys):
 
 def _project_imports():
     """{unit: set of units it imports}, read with ast from every .py file, imports inside functions
-    included. Units: env, physgraph, ppo, bench, the packages tasks and hands (each as a whole),
-    and every tools/ module."""
+    included. Units: env, physgraph, ppo, bench, and every module of tasks/, hands/ and tools/
+    (a package's __init__.py is the unit named by the package: `tasks`)."""
     root = os.path.dirname(os.path.abspath(__file__))
-    tool_names = {f[:-3] for f in os.listdir(os.path.join(root, "tools")) if f.endswith(".py") and f != "__init__.py"}
+    packages = ("tasks", "hands", "tools")
+    submodules = {f"{p}.{f[:-3]}" for p in packages for f in os.listdir(os.path.join(root, p))
+                  if f.endswith(".py") and f != "__init__.py"}
 
     def unit(module):
         top, _, rest = module.partition(".")
-        if top == "tools":
-            return f"tools.{rest.split('.')[0]}" if rest.split(".")[0] in tool_names else "tools"
-        return top if top in ("env", "physgraph", "ppo", "bench", "tasks", "hands") else None
+        if top in packages:
+            return f"{top}.{rest.split('.')[0]}" if f"{top}.{rest.split('.')[0]}" in submodules else top
+        return top if top in ("env", "physgraph", "ppo", "bench") else None
     graph = {}
     for folder in ("", "tasks", "hands", "tools"):
         for name in sorted(os.listdir(os.path.join(root, folder))):
             if not name.endswith(".py") or name.startswith("test_"):
                 continue
             module = ".".join(filter(None, [folder, name[:-3]])).replace(".__init__", "")
-            me = unit(module) if folder else name[:-3]
+            me = module
             deps = graph.setdefault(me, set())
             for node in ast.walk(ast.parse(open(os.path.join(root, folder, name)).read())):
                 if isinstance(node, ast.Import):
                     found = [unit(a.name) for a in node.names]
                 elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    found = [unit(node.module)] + ([unit(f"tools.{a.name}") for a in node.names] if node.module == "tools" else [])
+                    found = [unit(node.module)] + ([unit(f"{node.module}.{a.name}") for a in node.names]
+                                                   if node.module in packages else [])
                 else:
                     continue
                 deps.update(d for d in found if d and d != me)
@@ -1725,8 +1728,9 @@ def test_the_three_modules_import_no_tooling_and_no_import_forms_a_cycle():
     for core in ("physgraph", "env", "ppo"):
         assert not {d for d in graph[core] if d == "bench" or d.startswith("tools")}, (core, graph[core])
     assert graph["physgraph"] == set()
-    for tool in [u for u in graph if u.startswith("tools") or u == "bench"]:
-        assert all(tool not in graph[u] for u in ("physgraph", "env", "ppo", "tasks", "hands"))
+    tooling = {u for u in graph if u.startswith("tools") or u == "bench"}
+    for u in set(graph) - tooling:
+        assert not graph[u] & tooling, (u, graph[u] & tooling)
     state = {}
 
     def visit(u, path):

@@ -57,8 +57,9 @@ from dataclasses import dataclass
 import numpy as np
 
 import hands
-import tasks
+from hands.rotation import rotvec_to_mat
 from tasks._scene import wrist_ctrl
+from tasks._task import FPS
 
 PENETRATION_INSIDE = 0.001  # m: a frame whose deepest hand link is further inside a part counts as penetrating
 CONTACT_GAP = 0.002  # m: a fingertip in contact in the true grasp and this far off the surface has lost contact
@@ -101,7 +102,7 @@ def demonstration_errors(model, task, hand, frames, errors=DEMONSTRATION_ERRORS)
     vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from task (and hand),
     at `errors` times the task's capture_error_scale."""
     errors = errors.scaled(task.capture_error_scale)
-    sigma = errors.smoothing * tasks.FPS
+    sigma = errors.smoothing * FPS
     out = {}
     for side in hands.SIDES:
         G = len(hands.hand_joints(model, side).finger)
@@ -122,7 +123,7 @@ def demonstration_targets(model, task, hand, clean, errors=DEMONSTRATION_ERRORS)
     for side, (d_pos, d_rot, d_finger) in demonstration_errors(model, task, hand, len(ctrl), errors).items():
         hj, palm = hands.hand_joints(model, side), links.index(f"{side}_palm")
         pos, mat = clean["link_pos"][:, palm], clean["link_mat"][:, palm]
-        ctrl[:, hj.ctrl[hj.wrist]] = wrist_ctrl(side, pos + d_pos, mat @ tasks.rotvec_to_mat(d_rot))
+        ctrl[:, hj.ctrl[hj.wrist]] = wrist_ctrl(side, pos + d_pos, mat @ rotvec_to_mat(d_rot))
         fingers = ctrl[:, hj.ctrl[hj.finger]] + d_finger
         ctrl[:, hj.ctrl[hj.finger]] = np.clip(fingers, hj.lower[hj.finger], hj.upper[hj.finger])
     ref.update(ctrl=ctrl, preload=np.zeros(2), clean_tip_dist=clean["tip_dist"])

@@ -19,9 +19,9 @@ import mujoco
 import numpy as np
 
 import hands
-import tasks
 from tasks._scene import (HAND_HOME, SUBSTEPS, deepest_penetration, kinematics_and_contacts, part_qpos_adr,
                           tool_joint_adr, without_gravity)
+from tasks._task import FPS
 
 CLOSE_SPEED = 0.02  # rad per frame while closing the fingers onto a part
 CLOSE_SECONDS = 3.0  # the closing gives up after this long
@@ -126,7 +126,7 @@ def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in hj.finger_names]]
     moving = np.ones(len(ctrl), bool)
     touched = np.zeros(len(ctrl), bool)
-    for _ in range(int(CLOSE_SECONDS * tasks.FPS)):
+    for _ in range(int(CLOSE_SECONDS * FPS)):
         ctrl = np.where(moving, ctrl + np.clip(target - ctrl, -CLOSE_SPEED, CLOSE_SPEED), ctrl)
         data.ctrl[hj.ctrl[hj.finger]] = ctrl
         for _ in range(SUBSTEPS):

@@ -35,12 +35,12 @@ import mujoco
 import numpy as np
 
 import hands
-import tasks
 from hands.retarget import fit_fingertips, matched_fingertips
 from tasks._demonstration import DEMONSTRATION_ERRORS, demonstration_targets
 from tasks._grasp import SURFACE_TOLERANCE, back_off, close_grasp, grasp_per_frame, grasp_scene_at_home, held_part
 from tasks._scene import (HAND_HOME, deepest_geom_pair, deepest_penetration, kinematics_and_contacts,
                           palm_pose_from_part, scene_qpos, scene_spec, tool_joint_adr, wrist_ctrl)
+from tasks._task import FPS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE_DIR = os.path.join(ROOT, ".cache")
@@ -69,7 +69,7 @@ def task_grasps(task):
 
 def _motion(task):
     """The task motion at 60 Hz: a reference dict with tool_pose, object_pose (K, 7), tool_joint (K, R)."""
-    times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
+    times = np.arange(int(round(task.duration * FPS)) + 1) / FPS
     K = len(times)
     motion = task.motion(times)
     tool_joint = np.asarray(motion.get("tool_joint", np.zeros((K, 0))), float).reshape(K, len(task.tool_joints))

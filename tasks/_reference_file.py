@@ -14,9 +14,10 @@ its penetration is measured (`penetration`, see tasks.penetration_report), not r
 import numpy as np
 
 import hands
-import tasks
+from hands.rotation import mat_to_quat, quat_to_mat
 from tasks._reference import reference_kinematics
 from tasks._scene import scene_spec, wrist_ctrl
+from tasks._task import FPS, get
 
 # key -> (shape, meaning); K frames, G finger joints of the hand, R tool joints; {side} is rh / lh.
 REFERENCE_FILE_SCHEMA = {
@@ -55,13 +56,13 @@ def save_reference_file(path, task, hand, ref):
     """Write a reference (as load_reference returns it) in the .npz schema above."""
     model = scene_spec(task, hand).compile()
     palms = [hands.hand_link_names(model).index(f"{s}_palm") for s in hands.SIDES]
-    out = {"fps": np.array(tasks.FPS), "task": np.array(task.name), "tool": np.array(task.tool_name),
+    out = {"fps": np.array(FPS), "task": np.array(task.name), "tool": np.array(task.tool_name),
            "object": np.array(task.object_name), "hand": np.array(hand), "tool_pose": ref["tool_pose"],
            "object_pose": ref["object_pose"], "tool_joint": ref["tool_joint"]}
     for side, palm in zip(hands.SIDES, palms):
         hj = hands.hand_joints(model, side)
         out[f"{side}_wrist_pos"] = ref["link_pos"][:, palm]
-        out[f"{side}_wrist_quat"] = tasks.mat_to_quat(ref["link_mat"][:, palm])
+        out[f"{side}_wrist_quat"] = mat_to_quat(ref["link_mat"][:, palm])
         out[f"{side}_finger_names"] = np.array(hj.finger_names)
         out[f"{side}_finger_qpos"] = ref["ctrl"][:, hj.ctrl[hj.finger]]
     np.savez(path, **out)
@@ -76,9 +77,9 @@ def _resample(x, fps, quat=False):
         for k in range(1, len(x)):
             if np.dot(x[k], x[k - 1]) < 0:
                 x[k] = -x[k]
-    if fps != tasks.FPS:
+    if fps != FPS:
         src = np.arange(len(x)) / fps
-        dst = np.arange(int(np.floor(src[-1] * tasks.FPS + 1e-9)) + 1) / tasks.FPS
+        dst = np.arange(int(np.floor(src[-1] * FPS + 1e-9)) + 1) / FPS
         x = np.stack([np.interp(dst, src, x[:, j]) for j in range(x.shape[1])], 1) if x.shape[1] else np.zeros((len(dst), 0))
     return x / np.linalg.norm(x, axis=1, keepdims=True) if quat else x
 
@@ -110,7 +111,7 @@ def _check_task(path, data, hand):
         shape, meaning = _schema_entry(missing[0])
         raise ValueError(f"{path}: missing key '{missing[0]}' ({meaning}; expected shape {_shape_text(shape)})")
     text = {k: str(data[k]) for k in TEXT_KEYS}
-    task = tasks.get(text["task"])
+    task = get(text["task"])
     for key, want in (("tool", task.tool_name), ("object", task.object_name), ("hand", hand)):
         if text[key] != want:
             raise ValueError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} needs '{want}'")
@@ -147,8 +148,8 @@ def _check_arrays(path, data, task):
     fps = float(data["fps"])
     if not fps > 0:
         raise ValueError(f"{path}: fps must be positive, got {fps}")
-    if (K - 1) / fps * tasks.FPS < 1:
-        raise ValueError(f"{path}: {K} frames at {fps:g} Hz last less than two frames at {tasks.FPS:g} Hz")
+    if (K - 1) / fps * FPS < 1:
+        raise ValueError(f"{path}: {K} frames at {fps:g} Hz last less than two frames at {FPS:g} Hz")
     return fps
 
 
@@ -184,7 +185,7 @@ def reference_from_file(path, hand):
     ctrl = np.zeros((len(tool_pose), model.nu))
     for side in hands.SIDES:
         hj = hands.hand_joints(model, side)
-        wrist_mat = tasks.quat_to_mat(_resample(data[f"{side}_wrist_quat"], fps, quat=True))
+        wrist_mat = quat_to_mat(_resample(data[f"{side}_wrist_quat"], fps, quat=True))
         ctrl[:, hj.ctrl[hj.wrist]] = wrist_ctrl(side, _resample(data[f"{side}_wrist_pos"], fps), wrist_mat)
         for actuator, column in _finger_targets(path, data, hj, side, hand, fps).items():
             ctrl[:, actuator] = column
