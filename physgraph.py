@@ -1,7 +1,5 @@
-"""
-PhysGraph: a graph-transformer policy for bimanual dexterous manipulation, plus its two baselines.
-
-One file, torch only, so that it can be copied into another project on its own.
+"""PhysGraph: a graph-transformer policy for bimanual dexterous manipulation, plus its two
+baselines. One file, torch only, so that it can be copied into another project on its own.
 
 The policy sees one token per rigid body (each hand link, a state token per hand, the tool, the
 object), embeds each token with an MLP shared by its token type, prepends a learned [POL] token
@@ -22,16 +20,11 @@ and runs a pre-LN transformer whose attention gets a head-specific composite bia
     S(u, v)     serial mask: d(u, v) <= 1
     Y(u, v)     synergy mask: same anatomical level (>= 1), same hand, different finger; diagonal
 
-The bias lives on node pairs and is lifted to token pairs by a fixed token -> node index (both
-tokens of a hand's palm map to the palm node); the [POL] row and column get one learned per-head
-scalar (Graphormer's virtual token). It is built once per forward and shared by all layers. Its
-priors (docs/policy.md, "Biases that act") shape attention from the first forward, and every bias
-parameter starts non-zero, so every term gets a gradient from the first step (b_edge[:, 2] once a
-contact occurs). The heads read the final [POL] token alone, so the last layer computes only
-[POL]'s query row, whose bias is [POL]'s scalar for every key: the bias shapes the other layers.
-Training runs the fused attention of the last section (cfg.fused_attention): the same formula a
-batch chunk at a time with a hand-written backward, never storing the (B, H, T', T') bias or its
-gradient. It equals plain_attention up to float rounding; return_attention runs the plain one.
+The bias lives on node pairs, is lifted to token pairs by a fixed token -> node index, gets one
+learned per-head scalar on the [POL] row and column (Graphormer's virtual token), and is built
+once per forward for all layers. The last layer computes [POL]'s query row only (the heads read
+[POL] alone). Training runs the fused kernel of the last section (cfg.fused_attention), equal to
+plain_attention up to rounding. Why the priors are what they are: docs/policy.md.
 
 Shapes: B samples, N graph nodes, T tokens, T' = T + 1 with [POL] first, H heads, d token width,
 d_h = d / H head width, A actions, F features per token row.
