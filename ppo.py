@@ -407,31 +407,24 @@ def restore(ckpt, policy, value_norm, optimizer, env):
     """Weights, normalisers, optimiser and RNG states of a checkpoint, in place."""
     policy.load_state_dict(ckpt["policy"])
     value_norm.load_state_dict(ckpt["value_norm"])
-    saved_groups = len(ckpt["optimizer"]["param_groups"])
-    if saved_groups != len(optimizer.param_groups):   # checkpoints from before the bias had its own group
-        raise UsageError(f"the checkpoint's optimiser has {saved_groups} parameter group(s), this version "
-                         f"{len(optimizer.param_groups)}: it cannot be resumed (--eval still reads it)")
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["rng"]["torch"])
     env.rng.bit_generator.state = ckpt["rng"]["env"]
-    if "env_frame0" in ckpt["rng"]:   # start perturbations and the frame-0 share (older checkpoints: not kept)
-        env.start_rng.bit_generator.state = ckpt["rng"]["env_start"]
-        env.frame0_rng.bit_generator.state = ckpt["rng"]["env_frame0"]
-
-
-# what a checkpoint written before these flags existed ran with (so --eval and --resume keep it)
-UNRECORDED_ARGS = {"precision": "fp32", "frame0_share": 0.0, "tokens": "current"}
+    env.start_rng.bit_generator.state = ckpt["rng"]["env_start"]
+    env.frame0_rng.bit_generator.state = ckpt["rng"]["env_frame0"]
 
 
 def load_checkpoint(path):
+    """A checkpoint of this version of ppo.py (one with provenance and a token layout); an older
+    one, a truncated one or another file is refused in one line."""
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # a truncated or foreign file
         raise UsageError(f"cannot read checkpoint {path}: {exc}") from None
-    if isinstance(ckpt, dict) and isinstance(ckpt.get("args"), dict):
-        ckpt["args"] = {**UNRECORDED_ARGS, **ckpt["args"]}
+    if not (isinstance(ckpt, dict) and "provenance" in ckpt and "tokens" in ckpt.get("args", {})):
+        raise UsageError(f"{path} is not a checkpoint of this version of ppo.py (older ones are not read): train again")
     return ckpt
 
 
@@ -447,7 +440,7 @@ def check_compatible(ckpt, args, env, path, other_task_ok=False):
     Another task is allowed (zero-shot evaluation) only with other_task_ok."""
     meta, want = ckpt["meta"], run_meta(args, env)
     for key in ("hand", "reference", "policy", "preset", "tokens") + (() if other_task_ok else ("task",)):
-        if (key == "preset" and meta["policy"] == "mlp") or key not in meta:  # no reference: older checkpoints
+        if key == "preset" and meta["policy"] == "mlp":
             continue
         if meta[key] != want[key]:
             raise UsageError(f"checkpoint {path} is for {key} '{meta[key]}', not '{want[key]}'")

@@ -473,8 +473,9 @@ def test_bf16_stays_close_and_trains_every_parameter():
     assert backward_all(fast, obs) == []
 
 
-def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path):
-    """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision."""
+def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capsys):
+    """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision;
+    a checkpoint of an older version is refused in one line."""
     for precision in ("bf16", "fp32"):
         out = str(tmp_path / precision)
         assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
@@ -483,15 +484,15 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path):
         policy, saved, env = ppo.load_for_eval(args.eval, args)
         assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
         assert ppo.make_learner(saved, env)[0].cfg.bf16 == (precision == "bf16")   # what training builds
-    # a checkpoint from before the flags ran in fp32 from random starts only: it says so when loaded
+    # a checkpoint of an older version (no provenance, no token layout) is refused in one line
     path = os.path.join(out, "checkpoint.pt")
     ckpt = torch.load(path, weights_only=False)
-    for key in ("precision", "frame0_share"):
-        del ckpt["args"][key]
+    del ckpt["provenance"], ckpt["args"]["tokens"]
     torch.save(ckpt, path)
-    args, _ = ppo.parse_args(["--eval", path])
-    policy, saved, _ = ppo.load_for_eval(args.eval, args)
-    assert saved.precision == "fp32" and not policy.cfg.bf16 and saved.frame0_share == 0.0
+    capsys.readouterr()
+    assert ppo.main(["--eval", path]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "older ones are not read" in err
 
 
 @pytest.mark.parametrize("native", [False, True])
@@ -1881,25 +1882,6 @@ def test_checkpoint_for_another_policy_is_refused(tiny_run, capsys):
     assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
 
 
-def test_resume_refuses_an_optimiser_with_other_parameter_groups(tiny_run, tmp_path, capsys):
-    """A checkpoint from before the bias parameters had their own Adam group cannot be resumed:
-    one line, exit 2. One whose groups lack lr_scale (older torch state) resumes at scale 1."""
-    for groups, code in (("extra", 2), ("no_scale", 0)):
-        run = tmp_path / groups
-        shutil.copytree(tiny_run, run)
-        ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
-        if groups == "extra":
-            ckpt["optimizer"]["param_groups"].append(dict(ckpt["optimizer"]["param_groups"][0], params=[]))
-        else:
-            del ckpt["optimizer"]["param_groups"][0]["lr_scale"]
-        torch.save(ckpt, run / "checkpoint.pt")
-        assert ppo.main(["--resume", str(run), "--steps", "128", "--no-eval"]) == code
-        err = capsys.readouterr().err.strip()
-        assert (code == 0) == (err == "") and len(err.splitlines()) <= 1
-        if code == 2:
-            assert "cannot be resumed" in err
-
-
 def test_bench_bias_refuses_bad_checkpoints_in_one_line(tiny_run, capsys):
     assert bench.main(["bias", os.path.join(tiny_run, "missing.pt")]) == 2
     assert bench.main(["bias", os.path.join(tiny_run, "checkpoint.pt")]) == 2     # an MLP run
@@ -2315,7 +2297,7 @@ def test_table_skips_finished_runs_resumes_interrupted_ones_and_reports_failures
     _fake_finished_run(cfg, finished, 1.0, 1.0)
     for run in (interrupted, stale):   # a checkpoint of the run's own settings, no up-to-date evaluation
         os.makedirs(cfg.run_dir(run))
-        torch.save({"args": dataclasses.asdict(cfg.run_args(run))}, os.path.join(cfg.run_dir(run), "checkpoint.pt"))
+        torch.save({"args": dataclasses.asdict(cfg.run_args(run)), "provenance": {}}, os.path.join(cfg.run_dir(run), "checkpoint.pt"))
     _fake_progress(cfg.run_dir(interrupted), [1024], [10.0])
     _fake_finished_run(cfg, stale, 1.0, 1.0, eval_episodes=cfg.eval_episodes + 1)
     fake = _FakeTraining(cfg, fail={failing.name})
