@@ -1748,7 +1748,7 @@ def test_the_three_modules_import_no_tooling_and_no_import_forms_a_cycle():
 
 @pytest.mark.parametrize("command", [["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in
                                      ("env", "params", "policy", "train", "bias", "all", "table")]
-                         + [["-m", "tools.report"]])
+                         + [["-m", "tools.report"], ["-m", "tools.rollout"]])
 def test_help_prints_and_exits_0(command):
     """--help of ppo.py, bench.py and each bench.py subcommand: its usage on stdout, exit 0."""
     done = subprocess.run([sys.executable, *command, "--help"], cwd=os.path.dirname(os.path.abspath(__file__)),
@@ -2439,6 +2439,60 @@ def _png_pixels(png):
     rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + 3 * width)
     assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
     return (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).astype(np.uint8).reshape(height, width, 3)
+
+
+def _apng_frames(png):
+    """The frames (F, h, w, 3) a viewer shows for an APNG as draw.apng_bytes writes it: every
+    chunk's CRC and every sequence number checked, each frame's rectangle decoded and blended
+    (source for the first, alpha over the last for the others)."""
+    assert png.startswith(draw.PNG_SIGNATURE)
+    pos, chunks = len(draw.PNG_SIGNATURE), []
+    while pos < len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        data, crc = png[pos + 8:pos + 8 + length], struct.unpack(">I", png[pos + 8 + length:pos + 12 + length])[0]
+        assert crc == zlib.crc32(kind + data), kind
+        chunks.append((kind, data))
+        pos += 12 + length
+    width, height, depth, colour = struct.unpack(">IIBB", chunks[0][1][:10])
+    assert chunks[0][0] == b"IHDR" and (depth, colour) == (8, draw.PNG_COLOUR_RGBA) and chunks[-1][0] == b"IEND"
+    count, plays = struct.unpack(">II", chunks[1][1])
+    assert chunks[1][0] == b"acTL" and plays == 0
+    canvas, frames, sequence = np.zeros((height, width, 3), np.int64), [], 0
+    for kind, data in chunks[2:-1]:
+        if kind == b"fcTL":
+            seq, w, h, x, y, _, _, dispose, blend = struct.unpack(">IIIIIHHBB", data)
+            assert seq == sequence and dispose == 0 and blend == (len(frames) > 0)
+            sequence += 1
+            continue
+        if kind == b"fdAT":
+            assert struct.unpack(">I", data[:4])[0] == sequence
+            data, sequence = data[4:], sequence + 1
+        rows = np.frombuffer(zlib.decompress(data), np.uint8).reshape(h, 1 + 4 * w)
+        assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
+        rgba = (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).reshape(h, w, 4)
+        over = rgba[..., 3:] == 255
+        assert ((rgba[..., 3] == 255) | (rgba[..., 3] == 0)).all()
+        canvas[y:y + h, x:x + w] = np.where(over, rgba[..., :3], canvas[y:y + h, x:x + w])
+        frames.append(canvas.copy())
+    assert len(frames) == count
+    return np.stack(frames)
+
+
+@pytest.mark.parametrize("tolerance", [0, 8])
+def test_animated_png_plays_back_the_frames_it_was_given(tolerance):
+    """draw.apng_bytes: a valid APNG whose played frames equal the given ones (tolerance 0) or stay
+    within the tolerance of them (only changed rectangles stored), held frames included."""
+    rng = np.random.default_rng(0)
+    frames = np.repeat(rng.integers(0, 256, (1, 20, 30, 3)), 6, 0).astype(np.uint8)   # a still background
+    for i in range(1, 5):
+        frames[i, 4:9, 3 * i:3 * i + 6] = (250, 10, 10)                       # a square moving right
+        frames[i] = np.clip(frames[i].astype(int) + rng.integers(-3, 4, frames[i].shape), 0, 255)  # shading noise
+    png = draw.apng_bytes(frames, 80, tolerance)
+    played = _apng_frames(png)
+    assert played.shape == frames.shape
+    assert np.abs(played - frames).max() <= tolerance
+    if tolerance:                                                           # the noise is not redrawn: smaller
+        assert len(png) < 0.8 * len(draw.apng_bytes(frames, 80, 0))
 
 
 @pytest.fixture(scope="module")

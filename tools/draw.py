@@ -138,23 +138,54 @@ COLOUR_BAR_STEPS = 64                # colours in a colour bar
 # colour stops, low to high: viridis for attention (0 .. the frame's max), red-blue for the bias (-m .. m)
 SEQUENTIAL = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], float)
 DIVERGING = np.array([[33, 102, 172], [247, 247, 247], [178, 24, 43]], float)
-PNG_SIGNATURE, PNG_COLOUR_RGB, PNG_FILTER_UP = b"\x89PNG\r\n\x1a\n", 2, 2   # the PNG format's codes
+PNG_SIGNATURE, PNG_COLOUR_RGB, PNG_COLOUR_RGBA, PNG_FILTER_UP = b"\x89PNG\r\n\x1a\n", 2, 6, 2   # the format's codes
+
+
+def _png_chunk(kind, data):
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def _png_header(h, w, colour=2):
+    return _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))   # 8 bit, no interlace
+
+
+def _png_image_data(pixels, level=-1):
+    """The zlib stream (at compression `level`) of an (h, w, 3 or 4) uint8 image, every row 'Up'-filtered."""
+    h, w, c = pixels.shape
+    rows = np.ascontiguousarray(pixels, dtype=np.uint8).reshape(h, w * c)
+    up = rows.copy()
+    up[1:] -= rows[:-1]                                                   # uint8: differences mod 256
+    return zlib.compress(np.concatenate([np.full((h, 1), PNG_FILTER_UP, np.uint8), up], 1).tobytes(), level)
 
 
 def png_bytes(rgb):
-    """(h, w, 3) uint8 image -> a PNG file (8-bit RGB, every row 'Up'-filtered, zlib), written
-    with zlib and struct so that the report needs no imaging library."""
-    h, w, _ = rgb.shape
-    rows = np.ascontiguousarray(rgb, dtype=np.uint8).reshape(h, w * 3)
-    up = rows.copy()
-    up[1:] -= rows[:-1]                                                   # uint8: differences mod 256
-    raw = np.concatenate([np.full((h, 1), PNG_FILTER_UP, np.uint8), up], 1).tobytes()
+    """(h, w, 3) uint8 image -> a PNG file (8-bit RGB), written with zlib and struct so that the
+    report needs no imaging library."""
+    return PNG_SIGNATURE + _png_header(*rgb.shape[:2]) + _png_chunk(b"IDAT", _png_image_data(rgb)) + _png_chunk(b"IEND", b"")
 
-    def chunk(kind, data):
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
-    header = struct.pack(">IIBBBBB", w, h, 8, PNG_COLOUR_RGB, 0, 0, 0)  # bit depth 8, no interlace
-    return PNG_SIGNATURE + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b"")
+def apng_bytes(frames, delay_ms, tolerance=0):
+    """(F, h, w, 3) uint8 frames -> an animated PNG (APNG: browsers play it, other viewers show the
+    first frame), each frame shown delay_ms, looping. After the first, each frame is stored as the
+    rectangle of pixels that changed by more than `tolerance` (per channel) from what is shown,
+    the others in it transparent, drawn over the last (tolerance > 0: lossy, smaller)."""
+    F, h, w, _ = frames.shape
+    out = [PNG_SIGNATURE, _png_header(h, w, PNG_COLOUR_RGBA), _png_chunk(b"acTL", struct.pack(">II", F, 0))]  # 0: loop
+    opaque = np.concatenate([frames, np.full((F, h, w, 1), 255, np.uint8)], -1)   # (F, h, w, 4)
+    shown = frames[0].astype(np.int16)                                     # (h, w, 3) what a viewer shows
+    for i in range(F):
+        changed = np.ones((h, w), bool) if i == 0 else (np.abs(frames[i] - shown) > tolerance).any(-1)   # (h, w)
+        shown[changed] = frames[i][changed]
+        ys, xs = np.nonzero(changed) if changed.any() else ([0], [0])
+        y0, y1, x0, x1 = min(ys), max(ys) + 1, min(xs), max(xs) + 1
+        part = opaque[i, y0:y1, x0:x1] * changed[y0:y1, x0:x1, None]          # unchanged: (0, 0, 0, 0)
+        # fcTL: sequence, size, offset, delay delay_ms / 1000 s, dispose none, blend source (first) / over
+        control = struct.pack(">IIIIIHHBB", max(2 * i - 1, 0), x1 - x0, y1 - y0, x0, y0, int(round(delay_ms)), 1000,
+                              0, int(i > 0))
+        data = _png_image_data(part.astype(np.uint8), 9)
+        out += [_png_chunk(b"fcTL", control),
+                _png_chunk(b"IDAT", data) if i == 0 else _png_chunk(b"fdAT", struct.pack(">I", 2 * i) + data)]
+    return b"".join(out) + _png_chunk(b"IEND", b"")
 
 
 def png_uri(png):

@@ -86,13 +86,13 @@ def gl_unavailable():
     return None
 
 
-def offscreen_renderer(model):
-    """(mujoco.Renderer of FRAME_HEIGHT x FRAME_WIDTH, None), or (None, why there is none)."""
+def offscreen_renderer(model, height=FRAME_HEIGHT, width=FRAME_WIDTH):
+    """(mujoco.Renderer of height x width px, None), or (None, why there is none)."""
     reason = gl_unavailable()
     if reason:
         return None, reason
     try:
-        return mujoco.Renderer(model, FRAME_HEIGHT, FRAME_WIDTH), None
+        return mujoco.Renderer(model, height, width), None
     except Exception as exc:  # no GL library, no device: the report keeps everything else
         return None, f"mujoco.Renderer failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
 
@@ -105,37 +105,40 @@ def strip_steps(num_frames):
     return sorted(set(np.linspace(0, last, count).round().astype(int).tolist()))
 
 
-def scene_camera(env, data):
-    """A free camera on the centre of the graph's nodes at the start, far enough to see them all."""
+def scene_camera(env, data, view=(CAMERA_AZIMUTH, CAMERA_ELEVATION, CAMERA_FRAMING)):
+    """A free camera on the centre of the graph's nodes at the start, far enough to see them all;
+    view: (azimuth deg, elevation deg, distance per metre of the nodes' extent)."""
     pos = data.xpos[env.node_body]                                                     # (N, 3)
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.lookat[:] = pos.mean(0)
-    camera.distance = CAMERA_FRAMING * float((pos.max(0) - pos.min(0)).max())
-    camera.azimuth, camera.elevation = CAMERA_AZIMUTH, CAMERA_ELEVATION
+    camera.distance = view[2] * float((pos.max(0) - pos.min(0)).max())
+    camera.azimuth, camera.elevation = view[:2]
     return camera
 
 
 @torch.no_grad()
-def mean_action_episode(policy, args, render=True):
+def mean_action_episode(policy, args, render=True, every=0, size=(FRAME_HEIGHT, FRAME_WIDTH), **camera):
     """One episode of `policy`'s mean actions from the evaluation table's perturbed frame 0 (env
     seed REPORT_SEED: the same start for every policy). Returns the observation at every step
-    (a batch of one each; step k: after k control steps), PNG frames {step: bytes} at
-    strip_steps where `render` and a renderer exist ('renderer': None, or why there is none),
-    the env, and the end: {'step', 'cause'} (cause None: the reference's end), whose
-    frame is the last state seen (the env resets at the step an episode ends)."""
+    (a batch of one each; step k: after k control steps), frames {step: (h, w, 3) uint8} of `size`
+    at strip_steps (with `every`: every that many steps) where `render` and a renderer exist
+    ('renderer': None, or why there is none; `camera`: scene_camera's view), the env, and the
+    end: {'step', 'cause'} (cause None: the reference's end), whose frame is the last state seen
+    (the env resets at the step an episode ends)."""
     env = ppo.open_env(args, num_envs=1, seed=REPORT_SEED, random_start=False,
                        start_perturbation=True, nthread=1)
-    renderer, reason = offscreen_renderer(env.model) if render else (None, "not asked for")
-    obs, device, schedule = env.reset(), torch.device(args.device), strip_steps(env.num_frames)
+    renderer, reason = offscreen_renderer(env.model, *size) if render else (None, "not asked for")
+    obs, device = env.reset(), torch.device(args.device)
+    schedule = set(range(0, env.num_frames, every)) if every else strip_steps(env.num_frames)
     state = env.data(0) if renderer else None
-    camera = scene_camera(env, state) if renderer else None
+    camera = scene_camera(env, state, **camera) if renderer else None
     observations, frames, end = [], {}, {"step": env.num_frames - 1, "cause": None}
 
     def render_state(step):
         renderer.update_scene(state, camera=camera)
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = RENDER_SHADOWS
-        frames[step] = png_bytes(renderer.render())
+        frames[step] = renderer.render().copy()
 
     for k in range(1, env.num_frames):
         observations.append(obs)
@@ -294,9 +297,9 @@ def report_rollout(episodes, reason):
             for step in steps[start:start + FRAMES_PER_BAND]:
                 ended = bool(end["cause"]) and step == end["step"] - 1
                 caption = f"ended at {seconds(end['step'])}: {end['cause']}" if ended else seconds(step)
-                png = e["frames"].get(step)
-                cells.append("<td></td>" if png is None else
-                             f'<td class="{"end" if ended else ""}"><img src="{png_uri(png)}" width="{FRAME_WIDTH}" '
+                frame = e["frames"].get(step)
+                cells.append("<td></td>" if frame is None else
+                             f'<td class="{"end" if ended else ""}"><img src="{png_uri(png_bytes(frame))}" width="{FRAME_WIDTH}" '
                              f'height="{FRAME_HEIGHT}"><br>{xml_escape(caption)}</td>')
             rows.append(f"<tr><th>{xml_escape(label)}</th>{''.join(cells)}</tr>")
         bands.append("".join(rows))
