@@ -1746,6 +1746,15 @@ def test_the_three_modules_import_no_tooling_and_no_import_forms_a_cycle():
             visit(u, [])
 
 
+def test_no_function_of_the_three_modules_is_over_60_lines():
+    """physgraph.py, env.py and ppo.py read top to bottom: every function and method fits a screen."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    for name in ("physgraph.py", "env.py", "ppo.py"):
+        for node in ast.walk(ast.parse(open(os.path.join(root, name)).read())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                assert node.end_lineno - node.lineno + 1 <= 60, f"{name}: {node.name} is {node.end_lineno - node.lineno + 1} lines"
+
+
 @pytest.mark.parametrize("command", [["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in
                                      ("env", "params", "policy", "train", "bias", "all", "table")]
                          + [["-m", "tools.report"], ["-m", "tools.rollout"]])
