@@ -113,129 +113,6 @@ class UsageError(Exception):
     """Bad input from the command line: printed as one line, exit code 2."""
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, with its errors raised as one-line UsageErrors instead of a usage block."""
-
-    def error(self, message):
-        raise UsageError(message)
-
-
-def parse_args(argv=None):
-    """Args from the command line; `explicit` holds the names of the flags the user gave."""
-    parser = OneLineParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(Args):
-        help_text = f.metadata["help"].replace("%", "%%")   # argparse %-formats help texts
-        option, text = f"--{f.name.replace('_', '-')}", f"{help_text} (default: {f.default!r})"
-        if isinstance(f.default, bool):
-            parser.add_argument(option, action="store_const", const=True, default=None, help=text)
-        else:
-            parser.add_argument(option, type=type(f.default), default=None, help=text)
-    given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}
-    return Args(**given), set(given)
-
-
-def flag_ranges():
-    """{field: (low, high, what)} of every numeric flag of Args."""
-    return {f.name: f.metadata["range"] for f in dataclasses.fields(Args) if f.metadata["range"][2]}
-
-
-def check_choice(kind, value, valid):
-    if value not in valid:
-        plural = kind[:-1] + "ies" if kind.endswith("y") else kind + "s"
-        raise UsageError(f"unknown {kind} '{value}'; valid {plural}: {', '.join(valid)}")
-
-
-def validate(args):
-    """One line for each kind of bad input (UsageError -> exit code 2), before anything is written."""
-    if args.task.endswith(".npz"):
-        if not os.path.isfile(args.task):
-            raise UsageError(f"reference file not found: {args.task}")
-    elif args.task not in tasks.names():
-        raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
-    for kind, value, valid in (("hand", args.hand, envlib.HANDS), ("reference", args.reference, tasks.RECIPES),
-                               ("policy", args.policy, POLICIES), ("preset", args.preset, physgraph.PRESETS),
-                               ("precision", args.precision, PRECISIONS), ("device", args.device, ("cpu", "cuda")),
-                               ("token layout", args.tokens, envlib.TOKEN_LAYOUTS)):
-        check_choice(kind, value, valid)
-    for name, (low, high, what) in flag_ranges().items():
-        value, option = getattr(args, name), f"--{name.replace('_', '-')}"
-        if not math.isfinite(value) or value < low or (high is not None and value > high):
-            valid = f"from {low} to {high}" if high is not None else f"{low} or more"
-            raise UsageError(f"{option} must be {what}, {valid}; got {value}")
-    if args.steps == 0 and args.minutes == 0:
-        raise UsageError("--steps and --minutes are both 0: give at least one budget")
-    if args.lr > args.lr_max:
-        raise UsageError(f"--lr must be at most --lr-max = {args.lr_max}; got {args.lr}")
-    if args.minibatch > args.envs * args.horizon:
-        raise UsageError(f"--minibatch must be at most --envs x --horizon = {args.envs * args.horizon}; got {args.minibatch}")
-    if args.device == "cuda" and args.precision == "bf16":
-        raise UsageError("--precision bf16 is PhysGraph's CPU autocast path; with --device cuda use fp32 or auto")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
-
-
-def native_bf16(device="cpu"):
-    """Whether this CPU runs bf16 matmuls natively: AVX512-BF16 or AMX, torch's own instruction
-    checks (elsewhere, AVX-512 without BF16 or AVX2, bf16 is emulated, 2-4x slower than fp32).
-    PhysGraph's bf16 path is CPU autocast, so on CUDA the answer is False: the GPU runs fp32."""
-    if device.startswith("cuda"):
-        return False
-    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-
-
-def resolve_precision(precision, device="cpu"):
-    """The precision a run uses ('bf16' | 'fp32') and why: an explicit one as given; 'auto'
-    bf16 where the CPU runs it natively, fp32 elsewhere (and on CUDA)."""
-    if precision != "auto":
-        return precision, f"--precision {precision}"
-    if device.startswith("cuda"):
-        return "fp32", "auto: bf16 here is CPU autocast; on CUDA the policy runs fp32"
-    if native_bf16(device):
-        return "bf16", "auto: this CPU runs bf16 natively (AVX512-BF16 or AMX)"
-    return "fp32", "auto: this CPU has no native bf16 (no AVX512-BF16 or AMX: it would be emulated)"
-
-
-def git_commit():
-    """The checkout's commit ('+dirty' when tracked files differ from it), or 'unknown'."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
-                                timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
-                               text=True, timeout=10, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + ("+dirty" if dirty else "") if commit else "unknown"
-
-
-def cpu_model():
-    """The CPU's model name (Linux: /proc/cpuinfo), else what platform reports."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
-
-
-def provenance(args, precision_why=""):
-    """What a number depends on besides the flags: code, libraries, machine, threads, precision."""
-    return {"commit": git_commit(), "python": platform.python_version(), "torch": torch.__version__,
-            "mujoco": envlib.mujoco.__version__, "numpy": np.__version__, "cpu": cpu_model(),
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16(args.device),
-            "device": args.device, "threads": args.threads, "physics_threads": args.physics_threads,
-            "precision": args.precision, "precision_why": precision_why or f"--precision {args.precision}"}
-
-
-def provenance_line(prov):
-    """provenance() in one line, for logs and Markdown."""
-    return (f"commit {prov['commit']}; python {prov['python']}, torch {prov['torch']}, mujoco {prov['mujoco']}, "
-            f"numpy {prov['numpy']}; {prov['cpu']} ({prov['cpu_capability']}); {prov['threads']} torch / "
-            f"{prov['physics_threads']} physics threads; precision {prov['precision']} ({prov['precision_why']})")
-
-
 # ---------------------------------------------------------------------------------------------
 # Policies
 
@@ -381,6 +258,359 @@ def explained_variance(prediction, target):
     """1 - Var(target - prediction) / Var(target): 1 a perfect critic, 0 a constant one."""
     var = target.var()
     return float("nan") if var == 0 else float(1 - (target - prediction).var() / var)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training: rollout -> advantages -> update -> log
+
+class Rollout:
+    """Preallocated storage of one rollout, S steps x B envs: obs {key: (S, B, ...)}, action
+    (S, B, A), logp, value (the critic's normalised output), reward (with bootstrap), env_reward
+    (the env's own reward), done (S, B)."""
+
+    def __init__(self, obs, S, A, device):
+        B = next(iter(obs.values())).shape[0]
+        self.obs = {k: torch.zeros((S, *v.shape), dtype=v.dtype, device=device) for k, v in obs.items()}
+        self.action = torch.zeros(S, B, A, device=device)
+        self.logp, self.value, self.reward, self.env_reward, self.done = (
+            torch.zeros(S, B, device=device) for _ in range(5))
+
+    def flat(self):
+        """The observations as one batch of S * B samples."""
+        return {k: v.flatten(0, 1) for k, v in self.obs.items()}
+
+
+def to_device(obs, device):
+    return {k: v.to(device) for k, v in obs.items()}
+
+
+@torch.no_grad()
+def collect_rollout(env, policy, value_norm, obs, rollout, gamma, episodes):
+    """S steps of every env with sampled actions; fills `rollout`, appends finished episodes'
+    lengths and successes to `episodes` and returns the observation after the last step."""
+    device = rollout.action.device
+    finals = []   # (step, truncated (B,), final observations of those envs)
+    for s in range(rollout.action.shape[0]):
+        mean, log_std, value = policy(obs)
+        action = mean + log_std.exp() * torch.randn_like(mean)
+        next_obs, reward, terminated, truncated, info = env.step(action.clamp(-1, 1))
+        reward, truncated = reward.to(device), truncated.to(device)
+        if truncated.any():  # the true final observation, not the reset one
+            finals.append((s, truncated, {k: v[truncated] for k, v in to_device(info["final_obs"], device).items()}))
+        for key, v in obs.items():
+            rollout.obs[key][s] = v
+        rollout.action[s], rollout.logp[s], rollout.value[s] = action, gaussian_log_prob(mean, log_std, action), value
+        rollout.reward[s] = rollout.env_reward[s] = reward
+        rollout.done[s] = (terminated.to(device) | truncated).float()
+        if "episode" in info:
+            episodes["length"] += list(info["episode"]["length"])
+            episodes["success"] += list(info["episode"]["success"])
+        obs = to_device(next_obs, device)
+    if finals:   # the policy is fixed during the rollout: the final values in one forward at its end
+        final_obs = {k: torch.cat([f[2][k] for f in finals]) for k in finals[0][2]}
+        values = value_norm.denormalize(policy(final_obs)[2]).split([int(f[1].sum()) for f in finals])
+        for (s, truncated, _), value in zip(finals, values):
+            final_value = torch.zeros_like(rollout.reward[s])
+            final_value[truncated] = value
+            rollout.reward[s] = bootstrap_truncated(rollout.env_reward[s], truncated, final_value, gamma)
+    return obs
+
+
+def rollout_advantages(policy, value_norm, rollout, obs, args):
+    """GAE on the rollout in reward units (values denormalised with the statistics they were
+    predicted under); obs is the observation after the last step. Returns advantages, returns (S, B)."""
+    with torch.no_grad():
+        last_value = value_norm.denormalize(policy(obs)[2])
+    values = value_norm.denormalize(rollout.value)
+    return compute_gae(rollout.reward, values, rollout.done, last_value, args.gamma, args.gae_lambda)
+
+
+def set_lr(optimizer, state, lr):
+    state["lr"] = lr
+    for group in optimizer.param_groups:   # the bias parameters' group at lr_scale times the rest
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+
+
+def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state, comm=None):
+    """Clipped PPO epochs over the rollout; the KL rule sets the learning rate after each epoch.
+    The value normaliser takes this rollout's returns first (the critic learns the targets in the
+    statistics it is read with next); the observation normaliser only after the update, so that
+    the update sees the statistics its rollout was collected under (first ratio exactly 1).
+    The value clip is a trust region around the critic's own output during the rollout (in the
+    statistics it was read with), not around the old value re-expressed in the new statistics.
+    Only full minibatches are used (a ragged remainder would weigh a few samples like many).
+    With several ranks each passes its own rollout: minibatches, normalisers and the KL are pooled.
+    Returns the logged numbers."""
+    comm = comm or SINGLE
+    obs, n, A = rollout.flat(), advantages.numel(), rollout.action.shape[-1]
+    b_action, b_logp, b_adv = rollout.action.flatten(0, 1), rollout.logp.flatten(), advantages.flatten()
+    explained = explained_variance(value_norm.denormalize(rollout.value), returns)   # the critic before this update
+    value_norm.update(returns, comm.sum_)
+    b_target, b_value = value_norm.normalize(returns.flatten()), rollout.value.flatten()
+    ceiling = lr_ceiling(args.lr_max, budget_used(state, args))
+    set_lr(optimizer, state, min(state["lr"], ceiling))                  # the first epoch obeys the ceiling too
+    log = {"kl_per_epoch": [], "policy_loss": [], "value_loss": [], "clipfrac": []}
+    for _ in range(args.epochs):
+        perm, epoch_kls = torch.randperm(n, device=b_adv.device), []
+        for i in range(0, n - args.minibatch + 1, args.minibatch):   # full minibatches only
+            idx = perm[i: i + args.minibatch]
+            mean, log_std, value = policy({k: v[idx] for k, v in obs.items()})
+            out = ppo_losses(gaussian_log_prob(mean, log_std, b_action[idx]), b_logp[idx],
+                             normalize_advantages(b_adv[idx], comm.sum_), value, b_value[idx], b_target[idx],
+                             args.clip)
+            if "first_ratio_dev" not in log:  # before any gradient step: must be 0 (float noise)
+                log["first_ratio_dev"] = (out["ratio"] - 1).abs().max().item()
+            bounds = (torch.relu(mean - 1.1) ** 2 + torch.relu(-1.1 - mean) ** 2).sum(-1).mean()
+            entropy = (log_std.expand_as(mean) + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).mean()
+            loss = (out["policy_loss"] + args.value_coef * out["value_loss"] + args.bounds_coef * bounds
+                    - args.entropy_coef * entropy)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            comm.average_gradients(policy)
+            nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
+            optimizer.step()
+            epoch_kls.append(out["approx_kl"].item())
+            for key in ("policy_loss", "value_loss", "clipfrac"):
+                log[key].append(out[key].item())
+        kl = comm.mean(np.mean(epoch_kls))                     # the same on every rank: one learning rate
+        log["kl_per_epoch"].append(kl)
+        # per action dimension: a threshold on the summed KL would shrink with the action count
+        set_lr(optimizer, state, kl_adapted_lr(state["lr"], kl / A, args.kl_target, ceiling))
+    policy.update_normalizer(obs, comm.sum_)
+    log["explained_variance"] = explained
+    return {k: (float(np.mean(v)) if isinstance(v, list) and k != "kl_per_epoch" else v) for k, v in log.items()}
+
+
+COLUMNS = ["iteration", "env_steps", "steps_per_s", "env_reward", "episode_length", "success_rate", "kl",
+           "kl_per_epoch", "lr", "first_ratio_dev", "clipfrac", "explained_variance", "policy_loss", "value_loss",
+           "seconds"]
+
+
+def fresh_state(args):
+    """What a run carries across resumes besides weights: counters, budget used, KL-rule lr."""
+    return {"iteration": 0, "env_steps": 0, "seconds": 0.0, "lr": args.lr, "episodes": 0, "successes": 0,
+            "curve_points": 0}
+
+
+class StopOnCtrlC:
+    """Ctrl-C asks the run to stop after the current iteration, so that the checkpoint never holds
+    half an update; a second Ctrl-C quits at once (the last periodic checkpoint stays)."""
+
+    def __enter__(self):
+        self.asked, self.previous = False, None
+        try:
+            self.previous = signal.signal(signal.SIGINT, self._ask)
+        except ValueError:  # not the main thread: Ctrl-C does not reach this run
+            pass
+        return self
+
+    def _ask(self, *_):
+        if self.asked:
+            raise KeyboardInterrupt
+        self.asked = True
+        print("\nstopping after this iteration (Ctrl-C again to quit now)", flush=True)
+
+    def __exit__(self, *exc):
+        if self.previous is not None:
+            signal.signal(signal.SIGINT, self.previous)
+
+
+@dataclass
+class Run:
+    """What a training run is made of once set up (`setup_run`): its settings (precision resolved),
+    processes, folder, env, learner, counters and provenance."""
+    args: Args
+    comm: "Comm"
+    run_dir: str
+    env: object
+    device: torch.device
+    policy: nn.Module
+    value_norm: ValueNorm
+    optimizer: torch.optim.Optimizer
+    state: dict
+    prov: dict
+    resumed: bool
+
+
+def setup_run(args):
+    """The run of `args`, fresh or from its checkpoint (--resume); refuses to train into a folder
+    that holds a checkpoint unless --overwrite. Prints the run's first line."""
+    comm = Comm.from_env(args.device)
+    precision, precision_why = resolve_precision(args.precision, args.device)
+    args = dataclasses.replace(args, precision=precision)        # the checkpoint keeps what ran
+    torch.manual_seed(args.seed)                       # the same initial weights on every rank
+    run_dir = args.resume or args.out or default_run_dir(args)
+    if not args.resume and not args.overwrite and os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        raise UsageError(f"{run_dir} already holds a trained run: continue it with --resume {run_dir}, train "
+                         f"elsewhere with --out DIR, or replace it with --overwrite")
+    resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt")) if args.resume else None
+    env = open_env(args, num_envs=args.envs, seed=args.seed + comm.rank, nthread=args.physics_threads,
+                   start_perturbation=args.frame0_share > 0, frame0_share=args.frame0_share)
+    if comm.main:
+        os.makedirs(run_dir, exist_ok=True)  # after the env, so that a bad reference file leaves no folder
+    device = torch.device(f"cuda:{comm.local_rank}" if args.device == "cuda" else args.device)
+    policy, value_norm, optimizer = make_learner(dataclasses.replace(args, device=str(device)), env)
+    state = fresh_state(args)
+    if resume is not None:
+        check_compatible(resume, args, env, run_dir)
+        restore(resume, policy, value_norm, optimizer, env)
+        state = {**state, **resume["state"]}
+    if comm.rank > 0:  # own action noise and start frames, also when resuming with another world size
+        torch.manual_seed(args.seed + 1000 * comm.rank + state["iteration"])
+        env.rng, env.start_rng, env.frame0_rng = (np.random.default_rng([args.seed, comm.rank, state["iteration"], k])
+                                                  for k in range(3))
+    comm.broadcast_(policy)
+    prov = provenance(dataclasses.replace(args, device=str(device)), precision_why)
+    run = Run(args, comm, run_dir, env, device, policy, value_norm, optimizer, state, prov, resume is not None)
+    if comm.main:
+        print(run_header(run), flush=True)
+    return run
+
+
+def run_header(run):
+    """The run's first line (what trains, on what, for how long, in which precision and why) and
+    its provenance."""
+    a = run.args
+    budget = " and ".join(([f"{a.steps:,} env steps"] if a.steps else []) + ([f"{a.minutes:g} min"] if a.minutes else []))
+    return (f"run {run.run_dir}: task {a.task}, hand {a.hand}, policy {a.policy}"
+            f"{'' if a.policy == 'mlp' else ' (' + a.preset + ')'}, {physgraph.count_parameters(run.policy):,} "
+            f"parameters, {a.envs} envs x {run.comm.world} ranks, {run.env.num_actions} actions, "
+            f"{len(run.env.graph['token_type'])} tokens, budget {budget}, precision {a.precision} "
+            f"({run.prov['precision_why']})\n  {provenance_line(run.prov)}")
+
+
+def count_iteration(state, rollout, episodes, finished_before, seconds, world):
+    """The run's counters after one iteration (steps of every rank, the slowest rank's seconds)."""
+    state["iteration"] += 1
+    state["env_steps"] += rollout.reward.numel() * world
+    state["seconds"] += seconds
+    state["episodes"] += len(episodes["length"]) - finished_before
+    state["successes"] += int(np.sum(episodes["success"][finished_before:]))
+
+
+def train(args):
+    """Train `args.policy` on `args.task` (under torchrun: this rank's share of the run). Returns
+    {checkpoint, policy, state} (the checkpoint None if interrupted)."""
+    run = setup_run(args)
+    args, comm, state, policy, env = run.args, run.comm, run.state, run.policy, run.env
+    ckpt_path, csv_path = os.path.join(run.run_dir, "checkpoint.pt"), os.path.join(run.run_dir, "progress.csv")
+    if comm.main and (not run.resumed or not os.path.exists(csv_path)):
+        with open(csv_path, "w", newline="") as f:
+            csv.writer(f).writerow(COLUMNS)
+    if comm.main:
+        keep_curve_rows(os.path.join(run.run_dir, "curve.csv"), state["curve_points"])
+
+    def save():
+        if comm.main:
+            save_checkpoint(ckpt_path, policy, run.value_norm, run.optimizer, state, args, env, run.prov)
+
+    episodes = {"length": [], "success": []}
+    with StopOnCtrlC() as stop:
+        if budget_used(state, args) < 1.0:
+            obs = to_device(env.reset(), run.device)
+            if not run.resumed:  # statistics of the start states, so that the first update is not on raw inputs
+                policy.update_normalizer(obs, comm.sum_)
+            rollout = Rollout(obs, args.horizon, env.num_actions, run.device)
+        while budget_used(state, args) < 1.0 and not comm.max(stop.asked):   # every rank stops after one iteration
+            t_start, finished_before = time.time(), len(episodes["length"])
+            obs = collect_rollout(env, policy, run.value_norm, obs, rollout, args.gamma, episodes)
+            advantages, returns = rollout_advantages(policy, run.value_norm, rollout, obs, args)
+            log = ppo_update(policy, run.optimizer, run.value_norm, rollout, advantages, returns, args, state, comm)
+            seconds = comm.max(time.time() - t_start)  # the slowest rank's: every rank sees one budget
+            count_iteration(state, rollout, episodes, finished_before, seconds, comm.world)
+            if comm.main:
+                write_log(csv_path, state, log, rollout, episodes, seconds, comm.world, seconds_left(state, args))
+            episodes = {k: v[-200:] for k, v in episodes.items()}
+            if comm.main and not args.no_eval:   # outside the timed iteration; own env and seed: training unchanged
+                curve_checks(policy, dataclasses.replace(args, device=str(run.device)), state, run.run_dir)
+            if state["iteration"] % args.checkpoint_every == 0:
+                save()
+    save()
+    if stop.asked:
+        if comm.main:
+            print(f"interrupted: checkpoint written to {ckpt_path}; continue with --resume {run.run_dir}")
+        return {"checkpoint": None, "policy": policy, "state": state}
+    finish_run(run, ckpt_path)
+    return {"checkpoint": ckpt_path, "policy": policy, "state": state}
+
+
+def finish_run(run, ckpt_path):
+    """After the budget: the evaluation table (evaluation.json/.md) and the report, on rank 0."""
+    args, state = run.args, run.state
+    if run.comm.main:
+        print(f"trained {state['env_steps']} env steps in {state['seconds'] / 60:.1f} min; checkpoint {ckpt_path}")
+    if run.comm.main and not args.no_eval:
+        print(evaluation_table(run.policy.eval(), dataclasses.replace(args, device=str(run.device)), args.policy,
+                               run.run_dir, run.prov), flush=True)
+        if not args.no_report and write_report(run.run_dir) != 0:   # a finished, evaluated run never fails on its report
+            print(f"report not written; retry with --report {run.run_dir}", flush=True)
+    if run.comm.world > 1:
+        dist.barrier()                                 # the other ranks wait for rank 0's table
+
+
+CURVE_POINTS = 4          # learning-curve checks at 1/4, 2/4, 3/4 and 4/4 of the budget
+CURVE_COLUMNS = ["env_steps", "budget_share", "success", "E_t", "episodes"]
+
+
+def curve_checks(policy, args, state, run_dir):
+    """The learning-curve checks that the budget used so far has reached: SR and E_t from
+    perturbed frame 0 with mean actions over args.curve_episodes episodes, one row each in
+    RUN_DIR/curve.csv. evaluate() steps its own env with its own seed and draws no random
+    numbers for mean actions, so the training run is the same with and without them."""
+    path = os.path.join(run_dir, "curve.csv")
+    while args.curve_episodes and state["curve_points"] < CURVE_POINTS and \
+            budget_used(state, args) >= (state["curve_points"] + 1) / CURVE_POINTS:
+        state["curve_points"] += 1
+        m = evaluate(policy, args, args.curve_episodes, random_start=False)
+        new = not os.path.exists(path)
+        with open(path, "a", newline="") as f:
+            if new:
+                csv.writer(f).writerow(CURVE_COLUMNS)
+            csv.writer(f).writerow([state["env_steps"], state["curve_points"] / CURVE_POINTS, m["success"], m["E_t"],
+                                    args.curve_episodes])
+        print(f"curve check {state['curve_points']}/{CURVE_POINTS} at {state['env_steps']} env steps: SR from "
+              f"perturbed frame 0 (mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
+
+
+def keep_curve_rows(path, count):
+    """curve.csv with its first `count` checks only: a fresh run (count 0) starts it anew, a resumed
+    run drops checks made after its checkpoint (they are made again)."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))[1:count + 1]
+    if count == 0:
+        os.remove(path)
+        return
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows([CURVE_COLUMNS] + rows)
+
+
+def seconds_left(state, args):
+    """Training seconds until the budget is used, at the run's mean rate so far."""
+    used = budget_used(state, args)
+    return state["seconds"] * max(1.0 - used, 0.0) / used if used > 0 else float("nan")
+
+
+def write_log(csv_path, state, log, rollout, episodes, seconds, world=1, left_s=float("nan")):
+    """One printed line and one CSV row per iteration (rank 0's). steps_per_s counts every rank;
+    env_reward (the env's own mean reward per step, without the bootstrapped values) and success
+    (the share of the last 200 finished episodes) are rank 0's envs."""
+    recent = {k: v[-200:] for k, v in episodes.items()}
+    row = {"iteration": state["iteration"], "env_steps": state["env_steps"],
+           "steps_per_s": rollout.reward.numel() * world / seconds,
+           "env_reward": rollout.env_reward.mean().item(),
+           "episode_length": float(np.mean(recent["length"])) if recent["length"] else float("nan"),
+           "success_rate": float(np.mean(recent["success"])) if recent["success"] else float("nan"),
+           "kl": log["kl_per_epoch"][-1], "kl_per_epoch": " ".join(f"{k:.4g}" for k in log["kl_per_epoch"]),
+           "lr": state["lr"], "seconds": state["seconds"],
+           **{k: log[k] for k in ("first_ratio_dev", "clipfrac", "explained_variance", "policy_loss", "value_loss")}}
+    print(f"it {row['iteration']:4d}  steps {row['env_steps']:8d}  {row['steps_per_s']:6.0f} steps/s  "
+          f"reward {row['env_reward']:6.3f}  ep_len {row['episode_length']:6.1f}  success {row['success_rate']:.2f}  "
+          f"kl {row['kl']:.4f}  lr {state['lr']:.1e}  clipfrac {row['clipfrac']:.3f}  "
+          f"ev {row['explained_variance']:.2f}  left {left_s / 60:5.1f} min", flush=True)
+    with open(csv_path, "a", newline="") as f:
+        csv.writer(f).writerow([row[c] for c in COLUMNS])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -617,356 +847,136 @@ SINGLE = Comm()
 
 
 # ---------------------------------------------------------------------------------------------
-# Training: rollout -> advantages -> update -> log
+# The command line: flags checked before anything is written
 
-class Rollout:
-    """Preallocated storage of one rollout, S steps x B envs: obs {key: (S, B, ...)}, action
-    (S, B, A), logp, value (the critic's normalised output), reward (with bootstrap), env_reward
-    (the env's own reward), done (S, B)."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, with its errors raised as one-line UsageErrors instead of a usage block."""
 
-    def __init__(self, obs, S, A, device):
-        B = next(iter(obs.values())).shape[0]
-        self.obs = {k: torch.zeros((S, *v.shape), dtype=v.dtype, device=device) for k, v in obs.items()}
-        self.action = torch.zeros(S, B, A, device=device)
-        self.logp, self.value, self.reward, self.env_reward, self.done = (
-            torch.zeros(S, B, device=device) for _ in range(5))
-
-    def flat(self):
-        """The observations as one batch of S * B samples."""
-        return {k: v.flatten(0, 1) for k, v in self.obs.items()}
+    def error(self, message):
+        raise UsageError(message)
 
 
-def to_device(obs, device):
-    return {k: v.to(device) for k, v in obs.items()}
+def parse_args(argv=None):
+    """Args from the command line; `explicit` holds the names of the flags the user gave."""
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(Args):
+        help_text = f.metadata["help"].replace("%", "%%")   # argparse %-formats help texts
+        option, text = f"--{f.name.replace('_', '-')}", f"{help_text} (default: {f.default!r})"
+        if isinstance(f.default, bool):
+            parser.add_argument(option, action="store_const", const=True, default=None, help=text)
+        else:
+            parser.add_argument(option, type=type(f.default), default=None, help=text)
+    given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}
+    return Args(**given), set(given)
 
 
-@torch.no_grad()
-def collect_rollout(env, policy, value_norm, obs, rollout, gamma, episodes):
-    """S steps of every env with sampled actions; fills `rollout`, appends finished episodes'
-    lengths and successes to `episodes` and returns the observation after the last step."""
-    device = rollout.action.device
-    finals = []   # (step, truncated (B,), final observations of those envs)
-    for s in range(rollout.action.shape[0]):
-        mean, log_std, value = policy(obs)
-        action = mean + log_std.exp() * torch.randn_like(mean)
-        next_obs, reward, terminated, truncated, info = env.step(action.clamp(-1, 1))
-        reward, truncated = reward.to(device), truncated.to(device)
-        if truncated.any():  # the true final observation, not the reset one
-            finals.append((s, truncated, {k: v[truncated] for k, v in to_device(info["final_obs"], device).items()}))
-        for key, v in obs.items():
-            rollout.obs[key][s] = v
-        rollout.action[s], rollout.logp[s], rollout.value[s] = action, gaussian_log_prob(mean, log_std, action), value
-        rollout.reward[s] = rollout.env_reward[s] = reward
-        rollout.done[s] = (terminated.to(device) | truncated).float()
-        if "episode" in info:
-            episodes["length"] += list(info["episode"]["length"])
-            episodes["success"] += list(info["episode"]["success"])
-        obs = to_device(next_obs, device)
-    if finals:   # the policy is fixed during the rollout: the final values in one forward at its end
-        final_obs = {k: torch.cat([f[2][k] for f in finals]) for k in finals[0][2]}
-        values = value_norm.denormalize(policy(final_obs)[2]).split([int(f[1].sum()) for f in finals])
-        for (s, truncated, _), value in zip(finals, values):
-            final_value = torch.zeros_like(rollout.reward[s])
-            final_value[truncated] = value
-            rollout.reward[s] = bootstrap_truncated(rollout.env_reward[s], truncated, final_value, gamma)
-    return obs
+def flag_ranges():
+    """{field: (low, high, what)} of every numeric flag of Args."""
+    return {f.name: f.metadata["range"] for f in dataclasses.fields(Args) if f.metadata["range"][2]}
 
 
-def rollout_advantages(policy, value_norm, rollout, obs, args):
-    """GAE on the rollout in reward units (values denormalised with the statistics they were
-    predicted under); obs is the observation after the last step. Returns advantages, returns (S, B)."""
-    with torch.no_grad():
-        last_value = value_norm.denormalize(policy(obs)[2])
-    values = value_norm.denormalize(rollout.value)
-    return compute_gae(rollout.reward, values, rollout.done, last_value, args.gamma, args.gae_lambda)
+def check_choice(kind, value, valid):
+    if value not in valid:
+        plural = kind[:-1] + "ies" if kind.endswith("y") else kind + "s"
+        raise UsageError(f"unknown {kind} '{value}'; valid {plural}: {', '.join(valid)}")
 
 
-def set_lr(optimizer, state, lr):
-    state["lr"] = lr
-    for group in optimizer.param_groups:   # the bias parameters' group at lr_scale times the rest
-        group["lr"] = lr * group.get("lr_scale", 1.0)
+def validate(args):
+    """One line for each kind of bad input (UsageError -> exit code 2), before anything is written."""
+    if args.task.endswith(".npz"):
+        if not os.path.isfile(args.task):
+            raise UsageError(f"reference file not found: {args.task}")
+    elif args.task not in tasks.names():
+        raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
+    for kind, value, valid in (("hand", args.hand, envlib.HANDS), ("reference", args.reference, tasks.RECIPES),
+                               ("policy", args.policy, POLICIES), ("preset", args.preset, physgraph.PRESETS),
+                               ("precision", args.precision, PRECISIONS), ("device", args.device, ("cpu", "cuda")),
+                               ("token layout", args.tokens, envlib.TOKEN_LAYOUTS)):
+        check_choice(kind, value, valid)
+    for name, (low, high, what) in flag_ranges().items():
+        value, option = getattr(args, name), f"--{name.replace('_', '-')}"
+        if not math.isfinite(value) or value < low or (high is not None and value > high):
+            valid = f"from {low} to {high}" if high is not None else f"{low} or more"
+            raise UsageError(f"{option} must be {what}, {valid}; got {value}")
+    if args.steps == 0 and args.minutes == 0:
+        raise UsageError("--steps and --minutes are both 0: give at least one budget")
+    if args.lr > args.lr_max:
+        raise UsageError(f"--lr must be at most --lr-max = {args.lr_max}; got {args.lr}")
+    if args.minibatch > args.envs * args.horizon:
+        raise UsageError(f"--minibatch must be at most --envs x --horizon = {args.envs * args.horizon}; got {args.minibatch}")
+    if args.device == "cuda" and args.precision == "bf16":
+        raise UsageError("--precision bf16 is PhysGraph's CPU autocast path; with --device cuda use fp32 or auto")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
 
 
-def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state, comm=SINGLE):
-    """Clipped PPO epochs over the rollout; the KL rule sets the learning rate after each epoch.
-    The value normaliser takes this rollout's returns first (the critic learns the targets in the
-    statistics it is read with next); the observation normaliser only after the update, so that
-    the update sees the statistics its rollout was collected under (first ratio exactly 1).
-    The value clip is a trust region around the critic's own output during the rollout (in the
-    statistics it was read with), not around the old value re-expressed in the new statistics.
-    Only full minibatches are used (a ragged remainder would weigh a few samples like many).
-    With several ranks each passes its own rollout: minibatches, normalisers and the KL are pooled.
-    Returns the logged numbers."""
-    obs, n, A = rollout.flat(), advantages.numel(), rollout.action.shape[-1]
-    b_action, b_logp, b_adv = rollout.action.flatten(0, 1), rollout.logp.flatten(), advantages.flatten()
-    explained = explained_variance(value_norm.denormalize(rollout.value), returns)   # the critic before this update
-    value_norm.update(returns, comm.sum_)
-    b_target, b_value = value_norm.normalize(returns.flatten()), rollout.value.flatten()
-    ceiling = lr_ceiling(args.lr_max, budget_used(state, args))
-    set_lr(optimizer, state, min(state["lr"], ceiling))                  # the first epoch obeys the ceiling too
-    log = {"kl_per_epoch": [], "policy_loss": [], "value_loss": [], "clipfrac": []}
-    for _ in range(args.epochs):
-        perm, epoch_kls = torch.randperm(n, device=b_adv.device), []
-        for i in range(0, n - args.minibatch + 1, args.minibatch):   # full minibatches only
-            idx = perm[i: i + args.minibatch]
-            mean, log_std, value = policy({k: v[idx] for k, v in obs.items()})
-            out = ppo_losses(gaussian_log_prob(mean, log_std, b_action[idx]), b_logp[idx],
-                             normalize_advantages(b_adv[idx], comm.sum_), value, b_value[idx], b_target[idx],
-                             args.clip)
-            if "first_ratio_dev" not in log:  # before any gradient step: must be 0 (float noise)
-                log["first_ratio_dev"] = (out["ratio"] - 1).abs().max().item()
-            bounds = (torch.relu(mean - 1.1) ** 2 + torch.relu(-1.1 - mean) ** 2).sum(-1).mean()
-            entropy = (log_std.expand_as(mean) + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).mean()
-            loss = (out["policy_loss"] + args.value_coef * out["value_loss"] + args.bounds_coef * bounds
-                    - args.entropy_coef * entropy)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            comm.average_gradients(policy)
-            nn.utils.clip_grad_norm_(policy.parameters(), args.max_grad_norm)
-            optimizer.step()
-            epoch_kls.append(out["approx_kl"].item())
-            for key in ("policy_loss", "value_loss", "clipfrac"):
-                log[key].append(out[key].item())
-        kl = comm.mean(np.mean(epoch_kls))                     # the same on every rank: one learning rate
-        log["kl_per_epoch"].append(kl)
-        # per action dimension: a threshold on the summed KL would shrink with the action count
-        set_lr(optimizer, state, kl_adapted_lr(state["lr"], kl / A, args.kl_target, ceiling))
-    policy.update_normalizer(obs, comm.sum_)
-    log["explained_variance"] = explained
-    return {k: (float(np.mean(v)) if isinstance(v, list) and k != "kl_per_epoch" else v) for k, v in log.items()}
+# ---------------------------------------------------------------------------------------------
+# Precision and provenance: what a number depends on besides the flags
+
+def native_bf16(device="cpu"):
+    """Whether this CPU runs bf16 matmuls natively: AVX512-BF16 or AMX, torch's own instruction
+    checks (elsewhere, AVX-512 without BF16 or AVX2, bf16 is emulated, 2-4x slower than fp32).
+    PhysGraph's bf16 path is CPU autocast, so on CUDA the answer is False: the GPU runs fp32."""
+    if device.startswith("cuda"):
+        return False
+    return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
-COLUMNS = ["iteration", "env_steps", "steps_per_s", "env_reward", "episode_length", "success_rate", "kl",
-           "kl_per_epoch", "lr", "first_ratio_dev", "clipfrac", "explained_variance", "policy_loss", "value_loss",
-           "seconds"]
+def resolve_precision(precision, device="cpu"):
+    """The precision a run uses ('bf16' | 'fp32') and why: an explicit one as given; 'auto'
+    bf16 where the CPU runs it natively, fp32 elsewhere (and on CUDA)."""
+    if precision != "auto":
+        return precision, f"--precision {precision}"
+    if device.startswith("cuda"):
+        return "fp32", "auto: bf16 here is CPU autocast; on CUDA the policy runs fp32"
+    if native_bf16(device):
+        return "bf16", "auto: this CPU runs bf16 natively (AVX512-BF16 or AMX)"
+    return "fp32", "auto: this CPU has no native bf16 (no AVX512-BF16 or AMX: it would be emulated)"
 
 
-def fresh_state(args):
-    """What a run carries across resumes besides weights: counters, budget used, KL-rule lr."""
-    return {"iteration": 0, "env_steps": 0, "seconds": 0.0, "lr": args.lr, "episodes": 0, "successes": 0,
-            "curve_points": 0}
+def git_commit():
+    """The checkout's commit ('+dirty' when tracked files differ from it), or 'unknown'."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
+                               text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return commit + ("+dirty" if dirty else "") if commit else "unknown"
 
 
-class StopOnCtrlC:
-    """Ctrl-C asks the run to stop after the current iteration, so that the checkpoint never holds
-    half an update; a second Ctrl-C quits at once (the last periodic checkpoint stays)."""
-
-    def __enter__(self):
-        self.asked, self.previous = False, None
-        try:
-            self.previous = signal.signal(signal.SIGINT, self._ask)
-        except ValueError:  # not the main thread: Ctrl-C does not reach this run
-            pass
-        return self
-
-    def _ask(self, *_):
-        if self.asked:
-            raise KeyboardInterrupt
-        self.asked = True
-        print("\nstopping after this iteration (Ctrl-C again to quit now)", flush=True)
-
-    def __exit__(self, *exc):
-        if self.previous is not None:
-            signal.signal(signal.SIGINT, self.previous)
+def cpu_model():
+    """The CPU's model name (Linux: /proc/cpuinfo), else what platform reports."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
 
 
-@dataclass
-class Run:
-    """What a training run is made of once set up (`setup_run`): its settings (precision resolved),
-    processes, folder, env, learner, counters and provenance."""
-    args: Args
-    comm: Comm
-    run_dir: str
-    env: object
-    device: torch.device
-    policy: nn.Module
-    value_norm: ValueNorm
-    optimizer: torch.optim.Optimizer
-    state: dict
-    prov: dict
-    resumed: bool
+def provenance(args, precision_why=""):
+    """What a number depends on besides the flags: code, libraries, machine, threads, precision."""
+    return {"commit": git_commit(), "python": platform.python_version(), "torch": torch.__version__,
+            "mujoco": envlib.mujoco.__version__, "numpy": np.__version__, "cpu": cpu_model(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16(args.device),
+            "device": args.device, "threads": args.threads, "physics_threads": args.physics_threads,
+            "precision": args.precision, "precision_why": precision_why or f"--precision {args.precision}"}
 
 
-def setup_run(args):
-    """The run of `args`, fresh or from its checkpoint (--resume); refuses to train into a folder
-    that holds a checkpoint unless --overwrite. Prints the run's first line."""
-    comm = Comm.from_env(args.device)
-    precision, precision_why = resolve_precision(args.precision, args.device)
-    args = dataclasses.replace(args, precision=precision)        # the checkpoint keeps what ran
-    torch.manual_seed(args.seed)                       # the same initial weights on every rank
-    run_dir = args.resume or args.out or default_run_dir(args)
-    if not args.resume and not args.overwrite and os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
-        raise UsageError(f"{run_dir} already holds a trained run: continue it with --resume {run_dir}, train "
-                         f"elsewhere with --out DIR, or replace it with --overwrite")
-    resume = load_checkpoint(os.path.join(run_dir, "checkpoint.pt")) if args.resume else None
-    env = open_env(args, num_envs=args.envs, seed=args.seed + comm.rank, nthread=args.physics_threads,
-                   start_perturbation=args.frame0_share > 0, frame0_share=args.frame0_share)
-    if comm.main:
-        os.makedirs(run_dir, exist_ok=True)  # after the env, so that a bad reference file leaves no folder
-    device = torch.device(f"cuda:{comm.local_rank}" if args.device == "cuda" else args.device)
-    policy, value_norm, optimizer = make_learner(dataclasses.replace(args, device=str(device)), env)
-    state = fresh_state(args)
-    if resume is not None:
-        check_compatible(resume, args, env, run_dir)
-        restore(resume, policy, value_norm, optimizer, env)
-        state = {**state, **resume["state"]}
-    if comm.rank > 0:  # own action noise and start frames, also when resuming with another world size
-        torch.manual_seed(args.seed + 1000 * comm.rank + state["iteration"])
-        env.rng, env.start_rng, env.frame0_rng = (np.random.default_rng([args.seed, comm.rank, state["iteration"], k])
-                                                  for k in range(3))
-    comm.broadcast_(policy)
-    prov = provenance(dataclasses.replace(args, device=str(device)), precision_why)
-    run = Run(args, comm, run_dir, env, device, policy, value_norm, optimizer, state, prov, resume is not None)
-    if comm.main:
-        print(run_header(run), flush=True)
-    return run
+def provenance_line(prov):
+    """provenance() in one line, for logs and Markdown."""
+    return (f"commit {prov['commit']}; python {prov['python']}, torch {prov['torch']}, mujoco {prov['mujoco']}, "
+            f"numpy {prov['numpy']}; {prov['cpu']} ({prov['cpu_capability']}); {prov['threads']} torch / "
+            f"{prov['physics_threads']} physics threads; precision {prov['precision']} ({prov['precision_why']})")
 
 
-def run_header(run):
-    """The run's first line (what trains, on what, for how long, in which precision and why) and
-    its provenance."""
-    a = run.args
-    budget = " and ".join(([f"{a.steps:,} env steps"] if a.steps else []) + ([f"{a.minutes:g} min"] if a.minutes else []))
-    return (f"run {run.run_dir}: task {a.task}, hand {a.hand}, policy {a.policy}"
-            f"{'' if a.policy == 'mlp' else ' (' + a.preset + ')'}, {physgraph.count_parameters(run.policy):,} "
-            f"parameters, {a.envs} envs x {run.comm.world} ranks, {run.env.num_actions} actions, "
-            f"{len(run.env.graph['token_type'])} tokens, budget {budget}, precision {a.precision} "
-            f"({run.prov['precision_why']})\n  {provenance_line(run.prov)}")
-
-
-def count_iteration(state, rollout, episodes, finished_before, seconds, world):
-    """The run's counters after one iteration (steps of every rank, the slowest rank's seconds)."""
-    state["iteration"] += 1
-    state["env_steps"] += rollout.reward.numel() * world
-    state["seconds"] += seconds
-    state["episodes"] += len(episodes["length"]) - finished_before
-    state["successes"] += int(np.sum(episodes["success"][finished_before:]))
-
-
-def train(args):
-    """Train `args.policy` on `args.task` (under torchrun: this rank's share of the run). Returns
-    {checkpoint, policy, state} (the checkpoint None if interrupted)."""
-    run = setup_run(args)
-    args, comm, state, policy, env = run.args, run.comm, run.state, run.policy, run.env
-    ckpt_path, csv_path = os.path.join(run.run_dir, "checkpoint.pt"), os.path.join(run.run_dir, "progress.csv")
-    if comm.main and (not run.resumed or not os.path.exists(csv_path)):
-        with open(csv_path, "w", newline="") as f:
-            csv.writer(f).writerow(COLUMNS)
-    if comm.main:
-        keep_curve_rows(os.path.join(run.run_dir, "curve.csv"), state["curve_points"])
-
-    def save():
-        if comm.main:
-            save_checkpoint(ckpt_path, policy, run.value_norm, run.optimizer, state, args, env, run.prov)
-
-    episodes = {"length": [], "success": []}
-    with StopOnCtrlC() as stop:
-        if budget_used(state, args) < 1.0:
-            obs = to_device(env.reset(), run.device)
-            if not run.resumed:  # statistics of the start states, so that the first update is not on raw inputs
-                policy.update_normalizer(obs, comm.sum_)
-            rollout = Rollout(obs, args.horizon, env.num_actions, run.device)
-        while budget_used(state, args) < 1.0 and not comm.max(stop.asked):   # every rank stops after one iteration
-            t_start, finished_before = time.time(), len(episodes["length"])
-            obs = collect_rollout(env, policy, run.value_norm, obs, rollout, args.gamma, episodes)
-            advantages, returns = rollout_advantages(policy, run.value_norm, rollout, obs, args)
-            log = ppo_update(policy, run.optimizer, run.value_norm, rollout, advantages, returns, args, state, comm)
-            seconds = comm.max(time.time() - t_start)  # the slowest rank's: every rank sees one budget
-            count_iteration(state, rollout, episodes, finished_before, seconds, comm.world)
-            if comm.main:
-                write_log(csv_path, state, log, rollout, episodes, seconds, comm.world, seconds_left(state, args))
-            episodes = {k: v[-200:] for k, v in episodes.items()}
-            if comm.main and not args.no_eval:   # outside the timed iteration; own env and seed: training unchanged
-                curve_checks(policy, dataclasses.replace(args, device=str(run.device)), state, run.run_dir)
-            if state["iteration"] % args.checkpoint_every == 0:
-                save()
-    save()
-    if stop.asked:
-        if comm.main:
-            print(f"interrupted: checkpoint written to {ckpt_path}; continue with --resume {run.run_dir}")
-        return {"checkpoint": None, "policy": policy, "state": state}
-    finish_run(run, ckpt_path)
-    return {"checkpoint": ckpt_path, "policy": policy, "state": state}
-
-
-def finish_run(run, ckpt_path):
-    """After the budget: the evaluation table (evaluation.json/.md) and the report, on rank 0."""
-    args, state = run.args, run.state
-    if run.comm.main:
-        print(f"trained {state['env_steps']} env steps in {state['seconds'] / 60:.1f} min; checkpoint {ckpt_path}")
-    if run.comm.main and not args.no_eval:
-        print(evaluation_table(run.policy.eval(), dataclasses.replace(args, device=str(run.device)), args.policy,
-                               run.run_dir, run.prov), flush=True)
-        if not args.no_report and write_report(run.run_dir) != 0:   # a finished, evaluated run never fails on its report
-            print(f"report not written; retry with --report {run.run_dir}", flush=True)
-    if run.comm.world > 1:
-        dist.barrier()                                 # the other ranks wait for rank 0's table
-
-
-CURVE_POINTS = 4          # learning-curve checks at 1/4, 2/4, 3/4 and 4/4 of the budget
-CURVE_COLUMNS = ["env_steps", "budget_share", "success", "E_t", "episodes"]
-
-
-def curve_checks(policy, args, state, run_dir):
-    """The learning-curve checks that the budget used so far has reached: SR and E_t from
-    perturbed frame 0 with mean actions over args.curve_episodes episodes, one row each in
-    RUN_DIR/curve.csv. evaluate() steps its own env with its own seed and draws no random
-    numbers for mean actions, so the training run is the same with and without them."""
-    path = os.path.join(run_dir, "curve.csv")
-    while args.curve_episodes and state["curve_points"] < CURVE_POINTS and \
-            budget_used(state, args) >= (state["curve_points"] + 1) / CURVE_POINTS:
-        state["curve_points"] += 1
-        m = evaluate(policy, args, args.curve_episodes, random_start=False)
-        new = not os.path.exists(path)
-        with open(path, "a", newline="") as f:
-            if new:
-                csv.writer(f).writerow(CURVE_COLUMNS)
-            csv.writer(f).writerow([state["env_steps"], state["curve_points"] / CURVE_POINTS, m["success"], m["E_t"],
-                                    args.curve_episodes])
-        print(f"curve check {state['curve_points']}/{CURVE_POINTS} at {state['env_steps']} env steps: SR from "
-              f"perturbed frame 0 (mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
-
-
-def keep_curve_rows(path, count):
-    """curve.csv with its first `count` checks only: a fresh run (count 0) starts it anew, a resumed
-    run drops checks made after its checkpoint (they are made again)."""
-    if not os.path.exists(path):
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))[1:count + 1]
-    if count == 0:
-        os.remove(path)
-        return
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows([CURVE_COLUMNS] + rows)
-
-
-def seconds_left(state, args):
-    """Training seconds until the budget is used, at the run's mean rate so far."""
-    used = budget_used(state, args)
-    return state["seconds"] * max(1.0 - used, 0.0) / used if used > 0 else float("nan")
-
-
-def write_log(csv_path, state, log, rollout, episodes, seconds, world=1, left_s=float("nan")):
-    """One printed line and one CSV row per iteration (rank 0's). steps_per_s counts every rank;
-    env_reward (the env's own mean reward per step, without the bootstrapped values) and success
-    (the share of the last 200 finished episodes) are rank 0's envs."""
-    recent = {k: v[-200:] for k, v in episodes.items()}
-    row = {"iteration": state["iteration"], "env_steps": state["env_steps"],
-           "steps_per_s": rollout.reward.numel() * world / seconds,
-           "env_reward": rollout.env_reward.mean().item(),
-           "episode_length": float(np.mean(recent["length"])) if recent["length"] else float("nan"),
-           "success_rate": float(np.mean(recent["success"])) if recent["success"] else float("nan"),
-           "kl": log["kl_per_epoch"][-1], "kl_per_epoch": " ".join(f"{k:.4g}" for k in log["kl_per_epoch"]),
-           "lr": state["lr"], "seconds": state["seconds"],
-           **{k: log[k] for k in ("first_ratio_dev", "clipfrac", "explained_variance", "policy_loss", "value_loss")}}
-    print(f"it {row['iteration']:4d}  steps {row['env_steps']:8d}  {row['steps_per_s']:6.0f} steps/s  "
-          f"reward {row['env_reward']:6.3f}  ep_len {row['episode_length']:6.1f}  success {row['success_rate']:.2f}  "
-          f"kl {row['kl']:.4f}  lr {state['lr']:.1e}  clipfrac {row['clipfrac']:.3f}  "
-          f"ev {row['explained_variance']:.2f}  left {left_s / 60:5.1f} min", flush=True)
-    with open(csv_path, "a", newline="") as f:
-        csv.writer(f).writerow([row[c] for c in COLUMNS])
-
+# ---------------------------------------------------------------------------------------------
+# Evaluating, watching and reporting a checkpoint; main
 
 def load_for_eval(path, args, explicit=()):
     """Policy of a checkpoint, with the run's own args; flags given explicitly (task, hand,
