@@ -64,7 +64,7 @@ FAIL_OTHER = 0.08  # palm and level-2 links
 FAIL_NO_CONTACT_STEPS = 3  # a hand whose reference touches its part feels no force on it this long
 FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part counts as touching
 TOOL_JOINT_SLOTS = 1  # joint features per part token: tools with up to this many joints share a policy
-TOKEN_LAYOUTS = ("current", "release")  # where contact enters the tokens: see link_layout and state_layout
+TOKEN_LAYOUTS = ("release", "current")  # where contact enters the tokens (the first: the default): see link_layout
 MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
 UNSTABLE_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
                      int(mujoco.mjtWarning.mjWARN_BADQACC)]
@@ -105,15 +105,16 @@ def _layout(*fields):
     return slices, start
 
 
-def link_layout(tokens="current"):
-    """Per-link token features (all in the link's own wrist frame unless noted). `current`: with
-    the link's contact flag and log(1 + force); `release` (as the authors' code): without, so that
-    per-link contact reaches attention only through the contact edge bias."""
+def link_layout(tokens=TOKEN_LAYOUTS[0]):
+    """Per-link token features (all in the link's own wrist frame unless noted). `release` (the
+    default, as the authors' code): no contact, so that per-link contact reaches attention only
+    through the contact edge bias; `current` (the layout before): with the link's contact flag and
+    log(1 + force)."""
     contact = (("contact", 1), ("contact_force", 1)) if tokens == "current" else ()
     return _layout(("pos_in_wrist", 3), ("rot_in_wrist", 6), ("lin_vel", 3), ("ref_pos_delta", 3), *contact)
 
 
-def state_layout(num_joints, num_fingers, tokens="current"):
+def state_layout(num_joints, num_fingers, tokens=TOKEN_LAYOUTS[0]):
     """Per-hand state token: wrist pose and velocity (world), joints, reference deltas; with
     `release` tokens also each fingertip's contact force (N) in the wrist frame and its norm."""
     tips = (("tip_force", 4 * num_fingers),) if tokens == "release" else ()
@@ -184,7 +185,7 @@ def _hand_nodes(model, links, body_ids):
     return edges, level, finger, side
 
 
-def derive_graph(model, task, tokens="current"):
+def derive_graph(model, task, tokens=TOKEN_LAYOUTS[0]):
     """Plain-array description of the graph and the tokens, the whole contract physgraph.py reads:
     nodes (names, bone edges, finger, level, side), tokens (type, node, type names) and the
     feature size of each token type (token_dim, of the `tokens` layout); body_ids maps nodes to
@@ -225,7 +226,7 @@ class Env:
 
     def __init__(self, task="spread_bread", hand="artimano", num_envs=64, seed=0, device="cpu",
                  random_start=True, nthread=None, reward_config=None, reference="demonstration",
-                 start_perturbation=False, frame0_share=0.0, tokens="current"):
+                 start_perturbation=False, frame0_share=0.0, tokens=TOKEN_LAYOUTS[0]):
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if not 0.0 <= frame0_share <= 1.0:
@@ -501,7 +502,7 @@ class Env:
     def _link_tokens(self, s):
         """(B, L, F_link) per hand link, in its own wrist frame (see link_layout)."""
         L, f = self.num_links, self.link_slices
-        link = np.zeros((len(s["pos"]), L, link_layout()[1]), np.float32)
+        link = np.zeros((len(s["pos"]), L, link_layout(self.tokens)[1]), np.float32)
         link[..., f["pos_in_wrist"]] = s["pos_in_wrist"][:, :L]
         link[..., f["rot_in_wrist"]] = s["rot_in_wrist"][:, :L]
         link[..., f["lin_vel"]] = s["vel"][:, :L]

@@ -70,7 +70,7 @@ class Args:
     preset: str = flag("cpu", "PhysGraph size preset: cpu | paper")
     layers: int = flag(0, "PhysGraph transformer layers (0: the preset's)", 0, None, "a number of layers (0: the preset's)")
     prior_scale: float = flag(1.0, "factor on PhysGraph's initial bias priors (serial, synergy, contact, geometric)", 0.0, None, "a factor")
-    tokens: str = flag("current", "token layout: current (contact in each link token) | release (as the authors' code: fingertip forces in the hand's state token, per-link contact only through the bias)")
+    tokens: str = flag("release", "token layout: release (as the authors' code: fingertip forces in the hand's state token, per-link contact only through the bias) | current (also contact in each link token)")
     precision: str = flag("auto", "PhysGraph tokenizer and transformer matmuls: bf16 (autocast) | fp32 | auto (bf16 where the CPU or GPU runs it natively, else fp32)")
     envs: int = flag(64, "number of parallel environments", 1, None, "a number of environments")
     steps: int = flag(409600, "env steps of the whole run, the learning-rate schedule's length (0: limited by --minutes only)", 0, None, "a number of env steps (0: no step limit)")

@@ -1021,7 +1021,7 @@ def test_release_tokens_carry_tip_forces_in_the_state_token_and_no_link_contact(
     the `current` layout the same change moves the link's contact columns."""
     e = envlib.Env("spread_bread", "artimano", num_envs=4, seed=0, random_start=False, reference="clean",
                    tokens="release")
-    current = envlib.Env("spread_bread", "artimano", num_envs=4, seed=0, random_start=False, reference="clean")
+    current = envlib.Env("spread_bread", "artimano", num_envs=4, seed=0, random_start=False, reference="clean", tokens="current")
     e.reset()
     for _ in range(20):
         obs = e.step(torch.zeros(e.num_envs, e.num_actions))[0]
@@ -1094,7 +1094,7 @@ def test_every_policy_trains_on_release_tokens_and_the_layout_is_checked(tmp_pat
     mean, log_std, value = policy_net(env.reset())
     assert mean.shape == (1, env.num_actions) and torch.isfinite(mean).all() and torch.isfinite(value).all()
     if policy == "mlp":
-        assert env.flat_dim == envlib.Env("spread_bread", num_envs=1).flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
+        assert env.flat_dim == envlib.Env("spread_bread", num_envs=1, tokens="current").flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
     capsys.readouterr()
     assert ppo.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
     assert "is for tokens 'release', not 'current'" in capsys.readouterr().err
@@ -2324,10 +2324,10 @@ def test_table_skips_finished_runs_resumes_interrupted_ones_and_reports_failures
     command = by_dir[cfg.run_dir(new)]
     assert command[0] == sys.executable and command[command.index("--seed") + 1] == "3"
     assert command[command.index("--policy") + 1] == "mlp" and command[-len(tail):] == tail
-    assert command[command.index("--tokens") + 1] == cfg.tokens == "current"
-    release = table_tool.parse_table_args(["--tasks", "cut_bread", "--out", cfg.out, "--tokens", "release"])
-    assert release.run_args(release.runs()[0]).tokens == "release"
-    assert "--tokens" in (c := table_tool.train_command(release.runs()[0], release, "new")) and c[c.index("--tokens") + 1] == "release"
+    assert command[command.index("--tokens") + 1] == cfg.tokens == "release"
+    other = table_tool.parse_table_args(["--tasks", "cut_bread", "--out", cfg.out, "--tokens", "current"])
+    assert other.run_args(other.runs()[0]).tokens == "current"
+    assert "--tokens" in (c := table_tool.train_command(other.runs()[0], other, "new")) and c[c.index("--tokens") + 1] == "current"
     with open(tmp_path / "table" / "table.csv") as f:
         assert next(r for r in csv.DictReader(f) if r["row"] == "mlp")["runs"] == "4"   # from what finished
     fake.commands.clear()
@@ -2354,7 +2354,7 @@ def test_table_refuses_a_folder_that_holds_another_run(tmp_path, capsys):
     (["--", "--seed", "3"], "--seed cannot follow `--`: bench.py table sets it for every run"),
     (["--", "--no-eval"], "--no-eval cannot follow `--`"),
     (["--", "--tokens", "release"], "--tokens cannot follow `--`"),
-    (["--tokens", "mixed"], "unknown token layout 'mixed'; valid token layouts: current, release"),
+    (["--tokens", "mixed"], "unknown token layout 'mixed'; valid token layouts: release, current"),
 ])
 def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
     assert bench.main(["table", "--dry-run"] + argv) == 2
