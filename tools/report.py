@@ -44,6 +44,7 @@ FRAME_SPACING_S = 0.25               # seconds between them, at least
 CAMERA_AZIMUTH, CAMERA_ELEVATION = 150.0, -30.0   # deg: both hands from the front, above the table
 RENDER_SHADOWS = False               # off: software GL (no GPU, e.g. Mesa's llvmpipe) draws them slowly
 CAMERA_FRAMING = 1.4                 # camera distance per metre of the nodes' extent at the start
+REPORT_VIEW = (CAMERA_AZIMUTH, CAMERA_ELEVATION, CAMERA_FRAMING)   # scene_camera's view of the report
 BIAS_TERMS = ("spatial", "edge", "geometric", "anatomical")   # CompositeBias.terms, the [POL] scalar aside
 
 
@@ -105,7 +106,7 @@ def strip_steps(num_frames):
     return sorted(set(np.linspace(0, last, count).round().astype(int).tolist()))
 
 
-def scene_camera(env, data, view=(CAMERA_AZIMUTH, CAMERA_ELEVATION, CAMERA_FRAMING)):
+def scene_camera(env, data, view=REPORT_VIEW):
     """A free camera on the centre of the graph's nodes at the start, far enough to see them all;
     view: (azimuth deg, elevation deg, distance per metre of the nodes' extent)."""
     pos = data.xpos[env.node_body]                                                     # (N, 3)
@@ -118,12 +119,12 @@ def scene_camera(env, data, view=(CAMERA_AZIMUTH, CAMERA_ELEVATION, CAMERA_FRAMI
 
 
 @torch.no_grad()
-def mean_action_episode(policy, args, render=True, every=0, size=(FRAME_HEIGHT, FRAME_WIDTH), **camera):
+def mean_action_episode(policy, args, render=True, every=0, size=(FRAME_HEIGHT, FRAME_WIDTH), view=REPORT_VIEW):
     """One episode of `policy`'s mean actions from the evaluation table's perturbed frame 0 (env
     seed REPORT_SEED: the same start for every policy). Returns the observation at every step
     (a batch of one each; step k: after k control steps), frames {step: (h, w, 3) uint8} of `size`
     at strip_steps (with `every`: every that many steps) where `render` and a renderer exist
-    ('renderer': None, or why there is none; `camera`: scene_camera's view), the env, and the
+    ('renderer': None, or why there is none; `view`: scene_camera's), the env, and the
     end: {'step', 'cause'} (cause None: the reference's end), whose frame is the last state seen
     (the env resets at the step an episode ends)."""
     env = ppo.open_env(args, num_envs=1, seed=REPORT_SEED, random_start=False,
@@ -132,7 +133,7 @@ def mean_action_episode(policy, args, render=True, every=0, size=(FRAME_HEIGHT, 
     obs, device = env.reset(), torch.device(args.device)
     schedule = set(range(0, env.num_frames, every)) if every else strip_steps(env.num_frames)
     state = env.data(0) if renderer else None
-    camera = scene_camera(env, state, **camera) if renderer else None
+    camera = scene_camera(env, state, view) if renderer else None
     observations, frames, end = [], {}, {"step": env.num_frames - 1, "cause": None}
 
     def render_state(step):
