@@ -507,21 +507,23 @@ def test_precision_auto_follows_the_hardware_and_an_explicit_flag_wins(tmp_path,
     for flag, want in (("auto", "bf16" if native else "fp32"), ("fp32", "fp32"), ("bf16", "bf16")):
         out = str(tmp_path / flag)
         printed = io.StringIO()
+        evaluated = flag == "auto"   # the evaluation's provenance once: it is the run's (prov passed through)
         with contextlib.redirect_stdout(printed):
             assert ppo.main(TINY + ["--policy", "nobias", "--precision", flag, "--steps", "32", "--eval-episodes",
-                                    "1", "--no-report", "--out", out]) == 0
+                                    "1", "--no-report", "--out", out] + ([] if evaluated else ["--no-eval"])) == 0
         first = printed.getvalue().splitlines()[0]
         why = ("runs bf16 natively" if native else "has no native bf16") if flag == "auto" else f"--precision {flag}"
         assert f"precision {want} (" in first and why in first, first
         ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-        evaluation = json.loads(open(os.path.join(out, "evaluation.json")).read())
-        for prov in (ckpt["provenance"], evaluation["provenance"]):
+        evaluation = json.loads(open(os.path.join(out, "evaluation.json")).read()) if evaluated else None
+        for prov in (ckpt["provenance"], *([evaluation["provenance"]] if evaluated else [])):
             assert prov["precision"] == want and why in prov["precision_why"] and prov["native_bf16"] == native
             assert prov["torch"] == torch.__version__ and prov["mujoco"] == mujoco.__version__
             assert prov["numpy"] == np.__version__ and prov["cpu"] and prov["commit"]
         assert ckpt["args"]["precision"] == want          # what ran, not 'auto'
         assert ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())[0].cfg.bf16 == (want == "bf16")
-        assert ppo.provenance_line(evaluation["provenance"]) in open(os.path.join(out, "evaluation.md")).read()
+        if evaluated:
+            assert ppo.provenance_line(evaluation["provenance"]) in open(os.path.join(out, "evaluation.md")).read()
 
 
 def test_running_norm_matches_numpy():
