@@ -2408,8 +2408,14 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(table_tool, "start_run", lambda *a: pytest.fail("a finished run was started again"))
     assert bench.main(argv) == 0
     assert "2 finished, 0 to continue, 0 to train" in capsys.readouterr().out
+    # --no-train with a seed not yet trained: the table of the two finished runs, nothing started
+    (tmp_path / "table" / "table.csv").unlink()
+    seeds, cut = argv.index("--seeds") + 1, argv.index("--")
+    assert bench.main(argv[:seeds] + ["0,1"] + argv[seeds + 1:cut] + ["--no-train"] + argv[cut:]) == 0
+    assert "2 of 4 runs finished (--no-train: nothing trained)" in capsys.readouterr().out
+    with open(tmp_path / "table" / "table.csv") as f:
+        assert {r["row"]: r["runs"] for r in csv.DictReader(f) if r["row"] in ("nobias", "mlp")} == {"nobias": "1", "mlp": "1"}
     # --zero-shot: the finished checkpoints evaluated on cut_apple (cut_bread's variant), nothing trained
-    cut = argv.index("--")
     assert bench.main(argv[:cut] + ["--zero-shot"] + argv[cut:]) == 0
     md = (tmp_path / "table" / "table.md").read_text()
     for policy in ("nobias", "mlp"):

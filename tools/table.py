@@ -116,6 +116,7 @@ class TableConfig:
     ppo_flags: list        # extra ppo.py flags for every new run (after `--`)
     command: str           # the command line that made the table, for table.md
     dry_run: bool = False
+    no_train: bool = False   # train nothing: the table of the runs already finished (a partial table)
     zero_shot: bool = False  # after training: every finished run evaluated on its task's zero-shot variants
 
     def runs(self):
@@ -157,6 +158,8 @@ def table_parser():
     parser.add_argument("--eval-episodes", type=int, default=ppo.Args.eval_episodes,
                         help="episodes per row of every run's evaluation")
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
+    parser.add_argument("--no-train", action="store_true", help="train nothing: write the table of the runs that "
+                        "have finished (those still to train or continue are left out and counted)")
     parser.add_argument("--zero-shot", action="store_true", help="then evaluate every finished run's checkpoint on its "
                         "task's zero-shot variants (--list-tasks), evaluation only, into zeroshot_<task>.json")
     return parser
@@ -201,7 +204,7 @@ def parse_table_args(argv):
         policies=parse_names("--policies", "policy", a.policies, ppo.POLICIES),
         seeds=parse_seeds(a.seeds if a.seeds is not None else preset["seeds"]), steps=steps, jobs=a.jobs,
         out=os.path.abspath(a.out or preset["out"]), reference=a.reference, envs=a.envs,
-        eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, zero_shot=a.zero_shot,
+        eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, no_train=a.no_train, zero_shot=a.zero_shot,
         command=shlex.join(["python", "bench.py", "table"] + list(argv)))
     ppo.check_choice("reference", cfg.reference, tasks.RECIPES)
     ppo.check_choice("token layout", cfg.tokens, envlib.TOKEN_LAYOUTS)
@@ -371,6 +374,10 @@ def run_table(cfg):
     if cfg.dry_run:
         for run, status in todo:
             print(shlex.join(train_command(run, cfg, status)))
+        return 0
+    if cfg.no_train:
+        print(f"table: {counts['finished']} of {len(plan)} runs finished (--no-train: nothing trained); "
+              f"wrote {', '.join(write_table(cfg))}", flush=True)
         return 0
     os.makedirs(cfg.out, exist_ok=True)
     finished = [(run.policy, read_progress(cfg.run_dir(run))["seconds"][-1]) for run, st in plan if st == "finished"]
