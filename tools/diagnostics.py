@@ -41,13 +41,22 @@ def head_groups(cfg):
             "global": list(range(serial + synergy, cfg.n_heads))}
 
 
+def acting_layer(cfg):
+    """The last layer whose token rows reach the action: the one before the last, since the last
+    layer computes [POL]'s query row only in the policy's forward (layer 0 with a single layer)."""
+    return max(cfg.n_layers - 2, 0)
+
+
 @torch.no_grad()
-def attention_statistics(policy, obs, layer=-1):
+def attention_statistics(policy, obs, layer=None):
     """Where a layer's heads put their attention, over the token rows (not [POL]'s): the share of
     each row's mass on pairs with hop distance <= 1 (serial pairs), on synergy pairs (same level,
     same hand, other finger, or self) and, over rows with a contact, on the pairs in contact;
-    each beside the share a uniform head would give the same rows. Means over heads of a group."""
+    each beside the share a uniform head would give the same rows. Means over heads of a group.
+    layer None: acting_layer (the last layer's token rows are never computed in training)."""
     g = policy.graph
+    if layer is None:
+        layer = acting_layer(policy.cfg)
     attention = policy(obs, return_attention=True)[3]["attention"][layer][:, :, 1:]   # (B, H, T, T')
     B, H, T, Tp = attention.shape
     pairs = {"serial_pairs": _token_mask(g, g.serial_mask)[1:], "synergy_pairs": _token_mask(g, g.synergy_mask)[1:]}

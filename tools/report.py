@@ -1,5 +1,5 @@
 """The run report: RUN_DIR/report.html, one self-contained page (SVG and base64 PNG inline) with
-the learning curves, the evaluation table, the last layer's attention and the bias terms at two
+the learning curves, the evaluation table, the acting layer's attention and the bias terms at two
 frames of an evaluation episode, and that episode rendered beside the zero-action replay.
 
     python -m tools.report runs/spread_bread_artimano_physgraph_s0   # also run by ppo.py after training
@@ -20,14 +20,14 @@ import hands
 import physgraph
 import ppo
 import tasks
-from tools.diagnostics import head_groups, measure_biases
+from tools.diagnostics import acting_layer, head_groups, measure_biases
 from tools.draw import DIVERGING, MAP_CELL, SEQUENTIAL, heatmap_svg, png_bytes, png_uri, svg_line_chart
 from tools.table import read_evaluation, read_progress, trained_steps
 
 
 # ---------------------------------------------------------------------------------------------
 # The run report (python ppo.py --report RUN_DIR): RUN_DIR/report.html, one self-contained page
-# (SVG and base64 PNG inline) with the learning curves, the evaluation table, the last layer's
+# (SVG and base64 PNG inline) with the learning curves, the evaluation table, the acting layer's
 # attention and the bias terms at two frames of an evaluation episode, and that episode rendered
 
 REPORT_FILE = "report.html"
@@ -64,10 +64,10 @@ def token_blocks(graph):
 
 @torch.no_grad()
 def attention_and_bias(policy, obs):
-    """One sample's (obs: a batch of one) last-layer attention (H, T', T'), each row a softmax
-    over the keys; with a bias, also the bias (H, T', T') and its terms {name: (H, T', T')}."""
+    """One sample's (obs: a batch of one) attention (H, T', T') in the last layer whose token rows
+    reach the action (diagnostics.acting_layer), each row a softmax over the keys; with a bias, also the bias (H, T', T') and its terms {name: (H, T', T')}."""
     *_, info = policy(obs, return_attention=True)
-    out = {"attention": info["attention"][-1][0]}
+    out = {"attention": info["attention"][acting_layer(policy.cfg)][0]}
     if policy.bias is not None:
         out["bias"] = info["bias"][0]
         out["terms"] = {k: v[0] for k, v in policy.bias.terms(obs["contact"], obs["pos"]).items()}
@@ -222,7 +222,7 @@ def report_evaluation(run_dir):
 
 
 def report_attention_frame(policy, obs, labels, blocks):
-    """At one observation: the last layer's attention of every head, labelled by token, in its
+    """At one observation: the acting layer's attention of every head, labelled by token, in its
     group; and, with a bias, its four terms and their sum for every head (rows: terms, columns:
     heads), each term on one colour scale for all heads."""
     maps = attention_and_bias(policy, obs)
@@ -367,7 +367,7 @@ def write_report(run_dir, policy, args):
     progress = read_progress(run_dir)
     sections = (("curves", "Learning curves", report_curves(progress)),
                 ("evaluation", "Evaluation", report_evaluation(run_dir)),
-                ("attention", "Attention (last layer) and bias, at two steps of the mean-action episode",
+                ("attention", "Attention (the last layer whose token rows reach the action) and bias, at two steps of the mean-action episode",
                  report_attention(policy, args, episodes.get(label))),
                 ("rollout", "The episode, rendered: the policy beside the zero-action replay",
                  report_rollout(episodes, reason)))
