@@ -74,6 +74,7 @@ class PhysGraphConfig:
     sigma_init: float = 0.05                  # initial RBF bandwidth sigma (metres)
     spatial_decay: float = 0.3                # initial b_sp[h, d] = -spatial_decay * d (+ N(0, 0.02))
     use_bias: bool = True                     # False: no-bias ablation (no bias module, no contact/pos)
+    contact_edges: bool = True                # False: ablation, the edge term never sees contacts (tau by the bones alone)
     block_init_std: float = 0.1               # std of the transformer layers' initial weights (docs/policy.md, "Biases that act")
     bf16: bool = False                        # tokenizer + transformer matmuls in bf16 on the CPU (autocast)
     log_std_init: float = -3.0                # initial state-independent log std of the actions (ppo's default)
@@ -346,7 +347,7 @@ class Tokenizer(nn.Module):
 
     def forward(self, features):
         """features (B, n_features) normalised, the graph's feature_index layout -> (B, T, d)."""
-        g, B = self.graph, features.shape[0]
+        g = self.graph
         of_type = features.split([n * dim for n, dim in zip(g.tokens_per_type, g.token_dim)], 1)
         embedded = [f(x.unflatten(1, (n, dim)))                             # (B, T_type, dim) -> (B, T_type, d)
                     for f, x, n, dim in zip(self.type_mlps, of_type, g.tokens_per_type, g.token_dim) if n]
@@ -464,6 +465,8 @@ class PhysGraphPolicy(nn.Module):
         if self.bias is not None:
             assert 'contact' in obs and 'pos' in obs, "the full PhysGraph needs obs['contact'] and obs['pos']"
             contact, pos = obs['contact'], obs['pos']
+            if not self.cfg.contact_edges:                                  # ablation: no contact edges
+                contact = torch.zeros_like(contact)
             bias = BiasParts.of(self.bias, contact, pos) if fused else self.bias(contact, pos)   # (B, H, T', T')
         attentions = []
         # the tokenizer's and transformer's matmuls in bf16 where asked (the CPU's AMX units);

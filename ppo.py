@@ -70,6 +70,7 @@ class Args:
     preset: str = flag("cpu", "PhysGraph size preset: cpu | paper")
     layers: int = flag(0, "PhysGraph transformer layers (0: the preset's)", 0, None, "a number of layers (0: the preset's)")
     prior_scale: float = flag(1.0, "factor on PhysGraph's initial bias priors (serial, synergy, contact, geometric)", 0.0, None, "a factor")
+    no_contact_bias: bool = flag(False, "ablation: PhysGraph's edge term never sees contacts (its other bias terms as usual)")
     tokens: str = flag("release", "token layout: release (as the authors' code: fingertip forces in the hand's state token, per-link contact only through the bias) | current (also contact in each link token)")
     precision: str = flag("auto", "PhysGraph tokenizer and transformer matmuls: bf16 (autocast) | fp32 | auto (bf16 where the CPU or GPU runs it natively, else fp32)")
     envs: int = flag(64, "number of parallel environments", 1, None, "a number of environments")
@@ -117,10 +118,10 @@ class UsageError(Exception):
 # Policies
 
 def make_policy(name, env, preset=None, log_std_init=Args.log_std_init, precision="fp32", device="cpu", layers=0,
-                prior_scale=1.0):
+                prior_scale=1.0, contact_bias=True):
     """A module whose forward(obs) gives (mean, log_std, value) for env's observations
     (precision 'auto' is resolved for `device`; layers 0: the preset's; prior_scale multiplies
-    the preset's initial bias priors)."""
+    the preset's initial bias priors; contact_bias False: the edge term never sees contacts)."""
     check_choice("policy", name, POLICIES)
     if name == "mlp":
         return physgraph.MLPPolicy(env.flat_dim, env.num_actions, log_std_init=log_std_init)
@@ -130,6 +131,7 @@ def make_policy(name, env, preset=None, log_std_init=Args.log_std_init, precisio
     base = physgraph.PRESETS[preset]
     cfg = dataclasses.replace(base, use_bias=(name == "physgraph"), log_std_init=log_std_init,
                               bf16=(resolve_precision(precision, device)[0] == "bf16"), n_layers=layers or base.n_layers,
+                              contact_edges=contact_bias,
                               **{k: prior_scale * getattr(base, k) for k in PRIORS})
     return physgraph.PhysGraphPolicy(env.graph, env.num_actions, cfg)
 
@@ -140,7 +142,8 @@ PRIORS = ("serial_prior", "synergy_prior", "contact_prior", "geometric_prior")  
 def policy_options(args):
     """make_policy's keyword arguments from a run's Args."""
     return {"preset": args.preset, "log_std_init": args.log_std_init, "precision": args.precision,
-            "device": args.device, "layers": args.layers, "prior_scale": args.prior_scale}
+            "device": args.device, "layers": args.layers, "prior_scale": args.prior_scale,
+            "contact_bias": not args.no_contact_bias}
 
 
 def make_learner(args, env):

@@ -1124,6 +1124,32 @@ def test_layers_and_prior_scale_reach_the_policy_and_its_checkpoint(tmp_path):
                             "--no-eval", "--out", out]) == 0
     reloaded, saved, _ = ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
     assert (saved.layers, saved.prior_scale, len(reloaded.blocks)) == (3, 0.1, 3)
+    assert reloaded.cfg.contact_edges and not saved.no_contact_bias
+
+
+def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
+    """--no-contact-bias (the ablation of the contact edge): the policy's output is the same
+    whatever obs['contact'] says, and equal to the full policy's with no contacts; the other bias
+    inputs still act; the flag is kept in the run's args, so --eval rebuilds the same model."""
+    e = envlib.Env("spread_bread", num_envs=4, seed=0)
+    torch.manual_seed(0)
+    full = ppo.make_policy("physgraph", e, "cpu").eval()
+    torch.manual_seed(0)
+    ablated = ppo.make_policy("physgraph", e, "cpu", contact_bias=False).eval()
+    N, obs = full.graph.num_nodes, e.reset()
+    contacts = {**obs, "contact": torch.rand(4, N, N) < 0.3}
+    none = {**obs, "contact": torch.zeros(4, N, N, dtype=torch.bool)}
+    with torch.no_grad():
+        torch.testing.assert_close(ablated(contacts)[0], ablated(none)[0], rtol=0, atol=0)
+        torch.testing.assert_close(ablated(contacts)[0], full(none)[0], rtol=0, atol=0)
+        assert not torch.equal(full(contacts)[0], full(none)[0])                      # the full one reads them
+        moved = {**none, "pos": none["pos"] + 0.05 * torch.randn(none["pos"].shape)}
+        assert not torch.equal(ablated(moved)[0], ablated(none)[0])                   # positions still act
+    out = str(tmp_path / "run")
+    assert ppo.main(TINY + ["--policy", "physgraph", "--no-contact-bias", "--steps", "32", "--no-eval",
+                            "--out", out]) == 0
+    reloaded, saved, _ = ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    assert saved.no_contact_bias and not reloaded.cfg.contact_edges
 
 
 # One rotation module for the project: hands/rotation.py
