@@ -65,7 +65,8 @@ def token_blocks(graph):
 @torch.no_grad()
 def attention_and_bias(policy, obs):
     """One sample's (obs: a batch of one) attention (H, T', T') in the last layer whose token rows
-    reach the action (diagnostics.acting_layer), each row a softmax over the keys; with a bias, also the bias (H, T', T') and its terms {name: (H, T', T')}."""
+    reach the action (diagnostics.acting_layer), each row a softmax over the keys; with a bias,
+    also the bias (H, T', T') and its terms {name: (H, T', T')}."""
     *_, info = policy(obs, return_attention=True)
     out = {"attention": info["attention"][acting_layer(policy.cfg)][0]}
     if policy.bias is not None:
