@@ -30,15 +30,13 @@ Shapes: B samples, N graph nodes, T tokens, T' = T + 1 with [POL] first, H heads
 d_h = d / H head width, A actions, F features per token row.
 
 Usage:
-    graph = env.graph                                   # dict of lists / numpy arrays, see PhysicalGraph
-    policy = PhysGraphPolicy(graph, num_actions, PRESETS['cpu'])
-    policy.update_normalizer(obs)                       # on rollout data, after the update that used it
+    policy = PhysGraphPolicy(env.graph, num_actions, PRESETS['cpu'])   # env.graph: see PhysicalGraph
     mean, log_std, value = policy(obs)                  # obs: dict of batch-first tensors
+    policy.update_normalizer(obs)                       # on rollout data, after the update that used it
     mean, log_std, value, info = policy(obs, return_attention=True)   # info['attention'], info['bias']
     policy.bias.terms(obs['contact'], obs['pos'])       # the bias term by term
-Baselines:
-    PhysGraphPolicy(graph, num_actions, dataclasses.replace(cfg, use_bias=False))  # ignores contact/pos
-    MLPPolicy(flat_dim, num_actions)                                   # ManipTrans-style MLP on obs['flat']
+    PhysGraphPolicy(env.graph, num_actions, dataclasses.replace(cfg, use_bias=False))   # baseline: no bias
+    MLPPolicy(flat_dim, num_actions)                    # baseline: ManipTrans-style MLP on obs['flat']
 """
 
 import math
@@ -49,10 +47,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+
 # -----------------------------------------------------------------------------
 # configuration
-
-
 @dataclass
 class PhysGraphConfig:
     d_model: int = 64                         # token width d
@@ -103,10 +100,9 @@ def count_parameters(module):
     """Number of learnable scalars in a module."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
+
 # -----------------------------------------------------------------------------
 # observation normaliser
-
-
 class RunningNorm(nn.Module):
     """Running mean / variance of a feature tensor of shape `shape` (float64, parallel Welford
     combine of whole batches); forward returns (x - mean) / std clamped to +-NORM_CLIP.
@@ -145,10 +141,9 @@ class RunningNorm(nn.Module):
         mean, std = mean.to(x.dtype), (var + NORM_EPS).sqrt().to(x.dtype)
         return ((x - mean) / std).clamp(-NORM_CLIP, NORM_CLIP)
 
+
 # -----------------------------------------------------------------------------
 # the physical graph: static buffers built once from the env's description
-
-
 class PhysicalGraph(nn.Module):
     """Static node- and token-space buffers derived from the env's graph description (a dict of
     lists / numpy arrays): node_names (N), bone_edges (E, 2), node_finger (N,) 0..4 or -1,
@@ -226,10 +221,9 @@ class PhysicalGraph(nn.Module):
         """(B, N, N) bool node contacts -> (B, T', T') float, 0 on the [POL] row and column."""
         return self.lift(self.extend(contact.float()))
 
+
 # -----------------------------------------------------------------------------
 # the composite bias (its own module, as in Graphormer; attention only adds it)
-
-
 class CompositeBias(nn.Module):
     """The paper's composite attention bias (section IV), the formula at the top of the file."""
 
@@ -276,18 +270,15 @@ class CompositeBias(nn.Module):
         serial = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial, zeros(H - self.n_serial)])
         synergy = torch.cat([zeros(self.n_serial), self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
                              zeros(H - self.n_serial - self.n_synergy)])   # (H,) each, 0 on the global heads
-        on_nodes = {                                                        # (H, N, N) or (B, H, N, N)
-            'spatial': self.lambda_spatial * self.spatial_table[:, g.hop_distance],
-            'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3),
-            'anatomical': serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask}
+        on_nodes = {'spatial': self.lambda_spatial * self.spatial_table[:, g.hop_distance],   # (H, N, N)
+                    'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3)}    # (H | B, H, N, N)
         if pos is not None:
             gated_kernel = g.geometric_gate * self.rbf(pos)                 # (B, N, N)
             on_nodes['geometric'] = self.lambda_geometric * self.geometric_weight[:, None, None] * gated_kernel[:, None]
+        on_nodes['anatomical'] = serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask
         out = {name: g.lift(g.extend(term)) for name, term in on_nodes.items()}
         out['pol'] = g.lift(self.pol_bias[:, None, None] * g.pol_mask)      # (H, T', T')
-        if pos is None:
-            return out
-        return {k: out[k].expand(B, H, -1, -1) for k in ('spatial', 'edge', 'geometric', 'anatomical', 'pol')}
+        return out if pos is None else {k: v.expand(B, H, -1, -1) for k, v in out.items()}
 
     def rbf(self, pos):
         """kappa: positions (B, P, 3) of P points (nodes or tokens) -> (B, P, P) exp(-|p_u - p_v|^2 / (2 sigma^2))."""
@@ -296,10 +287,9 @@ class CompositeBias(nn.Module):
         sq_dist = torch.cdist(pos, pos, compute_mode='donot_use_mm_for_euclid_dist').square()
         return torch.exp(sq_dist * (-0.5 / self.log_sigma.exp() ** 2))
 
+
 # -----------------------------------------------------------------------------
 # attention, tokenizer and transformer
-
-
 def plain_attention(q, k, v, bias=None):
     """softmax(q k^T / sqrt(d_h) + bias) v per head, in fp32 (also under autocast): q (B, H, T_q,
     d_h) of T_q query tokens, k and v (B, H, T', d_h), bias broadcastable to (B, H, T_q, T') or
@@ -409,10 +399,9 @@ class Block(nn.Module):
         x = x[:, :1] + a.proj(y.to(z.dtype).transpose(1, 2).flatten(2))
         return x + self.ffn(self.ln_ffn(x))
 
+
 # -----------------------------------------------------------------------------
 # policies
-
-
 ACTION_OUT_GAIN = 0.01      # orthogonal gain of the action-mean output: near-zero actions at start
 
 
@@ -507,11 +496,10 @@ class MLPPolicy(nn.Module):
         z = self.trunk(self.encoder(self.flat_norm(obs['flat'])))           # (B, 64)
         return self.action_mean(z), self.log_std, self.value(z).squeeze(-1)
 
+
 # =============================================================================
 # fused attention: plain_attention a batch chunk at a time, with a hand-written backward
 # (cfg.fused_attention, for training; the tests hold the two equal)
-
-
 ATTENTION_CHUNK = 1 << 18   # logits per chunk (c * H * T'^2 floats): a chunk's ops stay in cache
 
 
