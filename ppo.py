@@ -10,24 +10,9 @@
     python ppo.py --task my_reference.npz                       # train on a reference file (README)
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
 
-Training episodes start at perturbed frame 0 (the evaluation's headline start) with probability
---frame0-share (0.5), else at a random reference frame. One loop, top to bottom, one small
-function per stage:
-  collect_rollout  S steps of every env into preallocated (S, B) storage; truncated episodes get
-                   gamma * V(true final observation) added to their last reward (one forward over
-                   all of the rollout's final observations at its end), terminated ones not
-  compute_gae      advantages and returns from the stored values
-  ppo_update       clipped PPO epochs (clipped value loss on normalised returns, bounds loss,
-                   gradient clipping); the learning rate follows the KL rule after each epoch
-  log / checkpoint one line and one CSV row per iteration; atomic checkpoints
-The PPO maths (log-probability, GAE, bootstrap, losses, KL rule, budget) are small pure functions
-beside the loop, each tested on hand-computed numbers. Every update sees the observation
-statistics that its rollout was collected under (the normaliser is updated after the update), so
-its first ratio is 1 and the KL rule measures only what the update itself did. Under torchrun
-each rank steps its own envs and `Comm` pools what the ranks share (gradients, normaliser
-statistics, the KL, the budget clock). Training ends with the evaluation table: the policy beside
-the zero-action replay, from perturbed frame 0 and from random start frames; then the run's
-report.html (learning curves, the table, attention maps and bias terms, the episode rendered).
+One loop, top to bottom, one small function per stage: collect_rollout -> compute_gae ->
+ppo_update -> log / checkpoint; the PPO maths are small pure functions beside it, each tested on
+hand-computed numbers. How each stage works and why: docs/training.md ("The loop").
 """
 import argparse
 import csv
@@ -998,30 +983,17 @@ def load_for_eval(path, args, explicit=()):
     return policy.to(torch.device(args.device)).eval(), saved, env
 
 
-def play(path, args, explicit=()):
-    if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
-        raise UsageError("--play needs a display (no DISPLAY is set); use --eval for numbers instead")
-    import mujoco.viewer
-    policy, saved, _ = load_for_eval(path, args, explicit)
-    env = open_env(saved, num_envs=1, random_start=False)
-    obs = env.reset()
-    shown = env.data(0)  # the viewer's copy of env 0
-    with mujoco.viewer.launch_passive(env.model, shown) as viewer:
-        while viewer.is_running():
-            with torch.no_grad():
-                action = policy(obs)[0].clamp(-1, 1)
-            obs = env.step(action)[0]
-            shown.qpos[:] = env.data(0).qpos
-            mujoco.mj_forward(env.model, shown)
-            viewer.sync()
-            time.sleep(1 / tasks.FPS)
+def run_tool(module, *argv):
+    """python -m MODULE ARGV in a process of its own (ppo.py imports nothing from tools/), in the
+    caller's folder with this file's on the import path. Returns its exit code."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    path = os.pathsep.join([here] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
+    return subprocess.run([sys.executable, "-m", module, *argv], env={**os.environ, "PYTHONPATH": path}).returncode
 
 
 def write_report(run_dir):
-    """RUN_DIR/report.html of the run's checkpoint, written by the tooling (python -m tools.report)
-    in a process of its own: ppo.py imports nothing from tools/. Returns its exit code."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    return subprocess.run([sys.executable, "-m", "tools.report", os.path.abspath(run_dir)], cwd=here).returncode
+    """RUN_DIR/report.html of the run's checkpoint, written by tools/report.py. Returns its exit code."""
+    return run_tool("tools.report", os.path.abspath(run_dir))
 
 
 def open_env(args, **kwargs):
@@ -1057,8 +1029,8 @@ def main(argv=None):
             policy, saved, _ = load_for_eval(args.eval, args, explicit)
             why = resolve_precision(args.precision, args.device)[1] if "precision" in explicit else "the checkpoint's"
             print(evaluation_table(policy, saved, saved.policy, prov=provenance(saved, why)))
-        elif args.play:
-            play(args.play, args, explicit)
+        elif args.play:   # the viewer, in tools/ (ppo.py imports nothing from tools/)
+            return run_tool("tools.play", *(sys.argv[1:] if argv is None else argv))
         elif args.report:
             return write_report(args.report)
         else:

@@ -2619,6 +2619,16 @@ def test_report_of_a_folder_without_a_checkpoint_exits_2(tmp_path, capfd):
     assert not os.path.exists(tmp_path / "report.html")
 
 
+def test_play_runs_tools_play_which_refuses_in_one_line_without_a_display(tiny_run, monkeypatch, capfd):
+    """--play runs python -m tools.play in a process of its own, from the caller's folder: without a
+    display it says so in one line, exit code 2."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.chdir(os.path.dirname(tiny_run))
+    assert ppo.main(["--play", os.path.join(os.path.basename(tiny_run), "checkpoint.pt")]) == 2
+    err = capfd.readouterr().err.strip()
+    assert "--play needs a display" in err and len(err.splitlines()) == 1
+
+
 # ==============================================================================================
 # tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement)
 # ==============================================================================================
