@@ -2648,6 +2648,9 @@ def test_stats_iqm_by_hand():
     assert stats.iqm([0, 1, 2, 3, 4, 100]) == 2.5
     assert stats.iqm([1, 2, 3]) == 2.0
     assert stats.iqm([5]) == 5.0
+    # the sizes of a table: n = 9 drops 2 per end, mean(2..6) = 4; n = 12 drops 3, mean(3..8) = 5.5;
+    # n = 18 drops 4, mean(4..13) = 8.5 (scipy.stats.trim_mean(range(n), 0.25) gives the same)
+    assert (stats.iqm(range(9)), stats.iqm(range(12)), stats.iqm(range(18))) == (4.0, 5.5, 8.5)
 
 
 def test_stats_iqm_matches_trim_mean_rule():
@@ -2666,7 +2669,7 @@ def test_stats_mean_interval_by_hand():
     # fall inside the 1/4 masses, so the 95 % interval is exactly (0, 1) around the mean 0.5
     assert stats.mean_interval([0.0, 1.0]) == (0.5, 0.0, 1.0)
     # three seeds: a resample of all-min (or all-max) has probability 1/27 = 3.7 % > 2.5 %, so the
-    # 95 % interval is (min, max) (with 2000 reps about 74 such draws are expected, 51 suffice)
+    # 95 % interval is (min, max) (with 50,000 reps about 1,850 such draws are expected, 1,251 suffice)
     point, low, high = stats.mean_interval([0.2, 0.5, 0.9])
     assert point == pytest.approx(1.6 / 3) and (low, high) == pytest.approx((0.2, 0.9))
     # eight seeds: all-min has probability 8**-8, the interval lies strictly inside (min, max)
@@ -2740,7 +2743,7 @@ def test_stats_reproducible_with_seed():
         assert low <= point <= high
         assert run(7).point == run(8).point
     # another seed, other draws; not checked for the probability of improvement, whose 3 x 3
-    # pairs put every replication on a grid of 1/54, so both seeds' quantiles land on one point
+    # pairs put every replication on a grid of 1/54, so two seeds' quantiles can land on one point
     for run in runs[:2]:
         assert run(7) != run(8)
     # the task order of the dict does not change the draws
@@ -2782,7 +2785,10 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     so 6 / 9; spread_bread, each x = 1 against (0, 1, 1): 1 + 2 x 0.5 = 2, so 6 / 9; mean 2/3 = 0.67.
     The per-task interval of a 3-seed mean is the seeds' [min, max]; curve
     AUC: the mean of the four checks, here (0 + 0.5 + 1 + 1) / 4 = 62.5 % for every physgraph run."""
-    cfg = _table(tmp_path, "--tasks", "cut_bread,spread_bread", "--policies", "physgraph,mlp", "--seeds", "0,1,2")
+    cfg = _table(tmp_path, "--tasks", "cut_bread,spread_bread,scoop_bowl", "--policies", "physgraph,mlp",
+                 "--seeds", "0,1,2")
+    # scoop_bowl: one physgraph seed only, so it stays out of the aggregate over tasks
+    _fake_finished_run(cfg, table_tool.TableRun("scoop_bowl", "artimano", "physgraph", 0), 0.0, 1.0)
     srs = {("cut_bread", "physgraph"): (1, 0, 1), ("spread_bread", "physgraph"): (1, 1, 1),
            ("cut_bread", "mlp"): (0, 0, 1), ("spread_bread", "mlp"): (0, 1, 1)}
     for (task, policy), values in srs.items():
@@ -2797,6 +2803,7 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     md = (tmp_path / "table" / "table.md").read_text()
     assert "| physgraph | 2 | 6 | 100 [" in md and "| mlp | 2 | 6 | 50 [" in md
     assert "| physgraph > mlp | 2 | 0.67 [" in md
+    assert "count: cut_bread (artimano), spread_bread (artimano). Left out until complete: scoop_bowl (artimano): 1 of 6 runs." in md
     with open(tmp_path / "table" / "table.csv") as f:
         rows = {(r["task"], r["row"]): r for r in csv.DictReader(f)}
     cut = rows[("cut_bread", "physgraph")]

@@ -23,7 +23,7 @@ import numpy as np
 
 TRIM_SHARE = 0.25        # IQM: share of the runs dropped from each end (interquartile)
 TIE_CREDIT = 0.5         # probability of improvement: a tied pair counts one half
-DEFAULT_REPS = 2000      # bootstrap replications (rliable's get_interval_estimates uses 50000)
+DEFAULT_REPS = 50_000    # bootstrap replications (rliable's get_interval_estimates default)
 DEFAULT_LEVEL = 0.95     # interval coverage
 
 

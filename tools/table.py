@@ -609,11 +609,14 @@ def table_markdown(cfg, rows, results):
              f"- Numbers are the mean ± sample standard deviation (n - 1) over the finished seeds "
              f"({', '.join(map(str, cfg.seeds))}); with one seed there is no ±. `runs`: the seeds a row "
              "averages (the zero-action replay: every run of the task, which all replay the same starts). "
-             "`table.csv` holds the same numbers at full precision, SR as a fraction.",
+             "`table.csv` holds these per-task numbers at full precision, SR as a fraction (the aggregate over "
+             "tasks is in this file only).",
              "- SR (%): the share of evaluation episodes that reach the end of the reference. The headline is SR "
              "with mean actions from perturbed frame 0; also from random start frames, and with sampled actions "
              "(frame 0 / random). E_t, E_r, E_j, E_ft: the errors of the mean-action episodes from frame 0 "
-             "(the floors: of their own episodes), averaged over each episode's frames until it ended.",
+             "(the floors: of their own episodes), averaged over each episode's frames until it ended. The headline's "
+             "[95 % interval] is a bootstrap over seeds; with 3 seeds it is their min and max (an all-min "
+             "resample has probability 1/27 > 2.5 %).",
              "- Floors: the zero-action replay (the reference itself) for mean actions, and the replay plus the "
              "same noise as each policy's final std for sampled actions.",
              "- **best**: the highest headline SR of the task, then the lowest E_t.",
@@ -673,28 +676,37 @@ def headline_scores(cfg, results, policy):
 
 def aggregate_markdown(cfg, results):
     """Over all tasks (rliable): per policy the IQM of the headline SR over tasks x seeds with a
-    stratified bootstrap interval, and the probability that PhysGraph beats each baseline."""
+    stratified bootstrap interval, and the probability that PhysGraph beats each baseline. Only the
+    (task, hand) strata on which every policy with a finished run has finished every seed of the
+    table count, so that every policy is aggregated over the same tasks, each with the same weight."""
     scores = {p: headline_scores(cfg, results, p) for p in cfg.policies}
     scores = {p: s for p, s in scores.items() if s}
     if not scores:
         return []
+    strata = sorted(set().union(*scores.values()))
+    complete = [t for t in strata if all(len(s.get(t, [])) == len(cfg.seeds) for s in scores.values())]
+    partial = [f"{t}: {sum(len(s.get(t, [])) for s in scores.values())} of {len(cfg.seeds) * len(scores)} runs"
+               for t in strata if t not in complete]
     lines = ["## Over all tasks", "",
              "SR from perturbed frame 0 with mean actions. IQM: the interquartile mean over every task x seed "
              "(rliable); probability of improvement P(X > Y): per task the share of seed pairs where X is "
-             "higher (ties half), averaged over the tasks both finished; [95 % stratified bootstrap intervals, "
-             f"strata = tasks, {stats.DEFAULT_REPS} replications]. With 3 seeds a task's interval is the seeds' "
-             "min and max.", "", "| policy | tasks | runs | IQM SR (%) [95 %] |", "|---|---|---|---|"]
+             "higher (ties half), averaged over the tasks; [95 % stratified bootstrap intervals, strata = task "
+             f"x hand, seeds resampled within each, {stats.DEFAULT_REPS} replications]. Only the tasks on which "
+             f"every policy here ({', '.join(scores)}) finished every seed ({', '.join(map(str, cfg.seeds))}) "
+             "count: " + (", ".join(complete) or "none yet") + "." + (f" Left out until complete: {'; '.join(partial)}."
+                                                                   if partial else ""), ""]
+    if not complete:
+        return lines
+    lines += ["| policy | tasks | runs | IQM SR (%) [95 %] |", "|---|---|---|---|"]
+    scores = {p: {t: s[t] for t in complete} for p, s in scores.items()}
     for policy, by_task in scores.items():
         lines.append(f"| {policy} | {len(by_task)} | {sum(map(len, by_task.values()))} | "
                      f"{stats.format_interval(*stats.stratified_iqm_interval(by_task))} |")
-    if "physgraph" in scores:
+    if "physgraph" in scores and len(scores) > 1:
         lines += ["", "| comparison | tasks | P(X > Y) [95 %] |", "|---|---|---|"]
         for other in [p for p in scores if p != "physgraph"]:
-            common = sorted(set(scores["physgraph"]) & set(scores[other]))
-            if common:
-                x, y = ({t: scores[p][t] for t in common} for p in ("physgraph", other))
-                lines.append(f"| physgraph > {other} | {len(common)} | "
-                             f"{stats.format_interval(*stats.probability_of_improvement_interval(x, y), digits=2, scale=1)} |")
+            interval = stats.probability_of_improvement_interval(scores["physgraph"], scores[other])
+            lines.append(f"| physgraph > {other} | {len(complete)} | {stats.format_interval(*interval, digits=2, scale=1)} |")
     return lines + [""]
 
 
