@@ -2809,4 +2809,4 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     cut = rows[("cut_bread", "physgraph")]
     assert (float(cut["SR_low"]), float(cut["SR_high"]), cut["SR_seeds"]) == (0.0, 1.0, "100 / 0 / 100")
     assert float(cut["curve_auc"]) == pytest.approx(0.625) and rows[("cut_bread", "mlp")]["curve_auc"] == ""
-    assert "SR from perturbed frame 0 (mean actions, curve checks)" in (tmp_path / "table" / "curves_cut_bread_artimano.svg").read_text()
+    assert "SR from perturbed frame 0</text>" in (tmp_path / "table" / "curves_cut_bread_artimano.svg").read_text()

@@ -741,10 +741,10 @@ def curve_series(curves, key):
             "band_low": [min(by_step[s]) for s in steps], "band_high": [max(by_step[s]) for s in steps]}
 
 
-CURVE_PANELS = (  # (file: progress.csv or curve.csv, its column, panel title, y values the axis shows at least)
-    ("curve", "success", "SR from perturbed frame 0 (mean actions, curve checks)", (0.0, 1.0)),
-    ("progress", "success_rate", "training success rate", (0.0, 1.0)),
-    ("progress", "env_reward", "training reward per step", ()))
+CURVE_PANELS = (  # (file: progress.csv or curve.csv, its column, panel title, y label, y values the axis shows at least)
+    ("curve", "success", "SR from perturbed frame 0", "SR (mean actions, curve checks)", (0.0, 1.0)),
+    ("progress", "success_rate", "training success rate", "success rate", (0.0, 1.0)),
+    ("progress", "env_reward", "training reward per step", "env reward", ()))
 CURVE_SIZE = (480, 320)        # px of one panel
 
 
@@ -756,14 +756,14 @@ def write_curves(cfg, results):
     for task in cfg.tasks:
         for hand in cfg.hands:
             charts = []
-            for source, key, title, y_range in CURVE_PANELS:
+            for source, key, title, y_label, y_range in CURVE_PANELS:
                 per_policy = [(p, [results[r][source] for r in results
                                    if (r.task, r.hand, r.policy) == (task, hand, p) and results[r][source]])
                               for p in cfg.policies]
                 per_policy = [(p, curves) for p, curves in per_policy if curves]
                 if per_policy:
                     charts.append(svg_line_chart(
-                        f"{task} ({hand}): {title}", "env steps", key.replace("_", " "),
+                        f"{task} ({hand}): {title}", "env steps", y_label,
                         [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
                           "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)], **curve_series(c, key)}
                          for p, c in per_policy], *CURVE_SIZE, x_range=(0, cfg.steps), y_range=y_range))
