@@ -2449,6 +2449,11 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
         assert (zero["source"], zero["task"], zero["eval_episodes"]) == ("cut_bread", "cut_apple", 2)
         sr = table_tool.metric_of(zero, "policy", "mean", "frame0", "success")
         assert f"| cut_bread -> cut_apple | artimano | {policy} | 1 | {sr * 100:.0f} [" in md
+        # beside it, the SR from random starts and E_t from frame 0 of the policy and of the replay
+        beside = [table_tool.metric_of(zero, who, "mean", start, metric) for start, metric in
+                  (("random", "success"), ("frame0", "E_t")) for who in ("policy", "replay")]
+        line = next(x for x in md.splitlines() if x.startswith(f"| cut_bread -> cut_apple | artimano | {policy} |"))
+        assert line.endswith(f"| {beside[0] * 100:.0f} / {beside[1] * 100:.0f} | {beside[2]:.2f} / {beside[3]:.2f} |")
 
 
 # ==============================================================================================

@@ -453,7 +453,9 @@ def evaluate_zero_shot(cfg):
 
 def zero_shot_markdown(cfg, results):
     """The zero-shot table: per (source -> target, policy) the headline SR with its interval and
-    per seed, beside the target's zero-action replay and noisy-replay floors."""
+    per seed, beside the target's zero-action replay and noisy-replay floors; then the SR from random
+    starts and E_t from frame 0, each beside the replay's (they tell apart a policy that does nothing
+    from one that tracks worse than the replay when every SR from frame 0 is 0)."""
     lines = []
     for source in cfg.tasks:
         for target in zero_shot_targets(source):
@@ -467,14 +469,19 @@ def zero_shot_markdown(cfg, results):
                 sr = [metric_of(e, "policy", "mean", "frame0", "success") for e in evaluations]
                 floors = [metric_of(e, "replay", "mean", "frame0", "success") for e in evaluations]
                 noisy = [metric_of(e, "noisy replay", "sampled", "frame0", "success") for e in evaluations]
+                beside = [" / ".join(cell(statistics.fmean(metric_of(e, kind, "mean", start, metric) for e in evaluations),
+                                          None, scale, digits) for kind in ("policy", "replay"))
+                          for start, metric, scale, digits in (("random", "success", 100, 0), ("frame0", "E_t", 1, 2))]
                 lines.append(f"| {source} -> {target} | {hand} | {policy} | {len(sr)} | "
                              f"{stats.format_interval(*stats.mean_interval(sr))} ({' / '.join(f'{v * 100:.0f}' for v in sr)}) | "
-                             f"{cell(statistics.fmean(floors), None, 100, 0)} | {cell(statistics.fmean(noisy), None, 100, 0)} |")
+                             f"{cell(statistics.fmean(floors), None, 100, 0)} | {cell(statistics.fmean(noisy), None, 100, 0)} | "
+                             + " | ".join(beside) + " |")
     if not lines:
         return []
     return ["## Zero-shot (evaluation only, `bench.py table --zero-shot`)", "",
-            "| source -> target | hand | policy | runs | SR frame 0 (%) [95 %] (per seed) | replay SR (%) | noisy replay SR (%) |",
-            "|---|---|---|---|---|---|---|"] + lines + [""]
+            "| source -> target | hand | policy | runs | SR frame 0 (%) [95 %] (per seed) | replay SR (%) | noisy replay SR (%) "
+            "| SR random starts (%): policy / replay | E_t frame 0 (cm): policy / replay |",
+            "|---|---|---|---|---|---|---|---|---|"] + lines + [""]
 
 
 # Aggregating ---------------------------------------------------------------------------------
