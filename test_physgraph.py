@@ -2653,9 +2653,10 @@ def test_stats_iqm_by_hand():
     assert stats.iqm([0, 1, 2, 3, 4, 100]) == 2.5
     assert stats.iqm([1, 2, 3]) == 2.0
     assert stats.iqm([5]) == 5.0
-    # the sizes of a table: n = 9 drops 2 per end, mean(2..6) = 4; n = 12 drops 3, mean(3..8) = 5.5;
-    # n = 18 drops 4, mean(4..13) = 8.5 (scipy.stats.trim_mean(range(n), 0.25) gives the same)
-    assert (stats.iqm(range(9)), stats.iqm(range(12)), stats.iqm(range(18))) == (4.0, 5.5, 8.5)
+    # the sizes of a table, on squares (an arithmetic sequence keeps its mean under any symmetric cut):
+    # n = 9 drops 2 per end, mean(4, 9, 16, 25, 36) = 18 (3 per end would give 16.67, none 22.67);
+    # n = 12 drops 3, mean of 3**2..8**2 = 199 / 6; n = 18 drops 4, mean of 4**2..13**2 = 80.5
+    assert [stats.iqm([i * i for i in range(n)]) for n in (9, 12, 18)] == [18.0, pytest.approx(199 / 6), 80.5]
 
 
 def test_stats_iqm_matches_trim_mean_rule():
@@ -2790,9 +2791,9 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     so 6 / 9; spread_bread, each x = 1 against (0, 1, 1): 1 + 2 x 0.5 = 2, so 6 / 9; mean 2/3 = 0.67.
     The per-task interval of a 3-seed mean is the seeds' [min, max]; curve
     AUC: the mean of the four checks, here (0 + 0.5 + 1 + 1) / 4 = 62.5 % for every physgraph run."""
-    cfg = _table(tmp_path, "--tasks", "cut_bread,spread_bread,scoop_bowl", "--policies", "physgraph,mlp",
+    cfg = _table(tmp_path, "--tasks", "cut_bread,spread_bread,scoop_bowl,pour_mug", "--policies", "physgraph,mlp",
                  "--seeds", "0,1,2")
-    # scoop_bowl: one physgraph seed only, so it stays out of the aggregate over tasks
+    # scoop_bowl: one physgraph seed only, pour_mug: no run, so both stay out of the aggregate over tasks
     _fake_finished_run(cfg, table_tool.TableRun("scoop_bowl", "artimano", "physgraph", 0), 0.0, 1.0)
     srs = {("cut_bread", "physgraph"): (1, 0, 1), ("spread_bread", "physgraph"): (1, 1, 1),
            ("cut_bread", "mlp"): (0, 0, 1), ("spread_bread", "mlp"): (0, 1, 1)}
@@ -2808,10 +2809,11 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     md = (tmp_path / "table" / "table.md").read_text()
     assert "| physgraph | 2 | 6 | 100 [" in md and "| mlp | 2 | 6 | 50 [" in md
     assert "| physgraph > mlp | 2 | 0.67 [" in md
-    assert "count: cut_bread (artimano), spread_bread (artimano). Left out until complete: scoop_bowl (artimano): 1 of 6 runs." in md
+    assert "count: cut_bread (artimano), spread_bread (artimano). Left out until complete: scoop_bowl (artimano): 1 of 6 runs; pour_mug (artimano): 0 of 6 runs." in md
     with open(tmp_path / "table" / "table.csv") as f:
         rows = {(r["task"], r["row"]): r for r in csv.DictReader(f)}
     cut = rows[("cut_bread", "physgraph")]
     assert (float(cut["SR_low"]), float(cut["SR_high"]), cut["SR_seeds"]) == (0.0, 1.0, "100 / 0 / 100")
     assert float(cut["curve_auc"]) == pytest.approx(0.625) and rows[("cut_bread", "mlp")]["curve_auc"] == ""
+    assert "SR (mean actions, curve checks)</text>" in (tmp_path / "table" / "curves_cut_bread_artimano.svg").read_text()
     assert "SR from perturbed frame 0</text>" in (tmp_path / "table" / "curves_cut_bread_artimano.svg").read_text()

@@ -469,9 +469,11 @@ def zero_shot_markdown(cfg, results):
                 sr = [metric_of(e, "policy", "mean", "frame0", "success") for e in evaluations]
                 floors = [metric_of(e, "replay", "mean", "frame0", "success") for e in evaluations]
                 noisy = [metric_of(e, "noisy replay", "sampled", "frame0", "success") for e in evaluations]
-                beside = [" / ".join(cell(statistics.fmean(metric_of(e, kind, "mean", start, metric) for e in evaluations),
-                                          None, scale, digits) for kind in ("policy", "replay"))
-                          for start, metric, scale, digits in (("random", "success", 100, 0), ("frame0", "E_t", 1, 2))]
+                beside = []
+                for start, metric, scale, digits in (("random", "success", 100, 0), ("frame0", "E_t", 1, 2)):
+                    values = [[metric_of(e, kind, "mean", start, metric) for e in evaluations] for kind in ("policy", "replay")]
+                    beside.append(" / ".join(cell(statistics.fmean(v) if None not in v else None, None, scale, digits)
+                                             for v in values))
                 lines.append(f"| {source} -> {target} | {hand} | {policy} | {len(sr)} | "
                              f"{stats.format_interval(*stats.mean_interval(sr))} ({' / '.join(f'{v * 100:.0f}' for v in sr)}) | "
                              f"{cell(statistics.fmean(floors), None, 100, 0)} | {cell(statistics.fmean(noisy), None, 100, 0)} | "
@@ -690,8 +692,9 @@ def aggregate_markdown(cfg, results):
     scores = {p: s for p, s in scores.items() if s}
     if not scores:
         return []
-    strata = sorted(set().union(*scores.values()))
+    strata = [f"{task} ({hand})" for task in cfg.tasks for hand in cfg.hands]   # headline_scores' keys, table order
     complete = [t for t in strata if all(len(s.get(t, [])) == len(cfg.seeds) for s in scores.values())]
+    absent = [p for p in cfg.policies if p not in scores]
     partial = [f"{t}: {sum(len(s.get(t, [])) for s in scores.values())} of {len(cfg.seeds) * len(scores)} runs"
                for t in strata if t not in complete]
     lines = ["## Over all tasks", "",
@@ -701,7 +704,10 @@ def aggregate_markdown(cfg, results):
              f"x hand, seeds resampled within each, {stats.DEFAULT_REPS} replications]. Only the tasks on which "
              f"every policy here ({', '.join(scores)}) finished every seed ({', '.join(map(str, cfg.seeds))}) "
              "count: " + (", ".join(complete) or "none yet") + "." + (f" Left out until complete: {'; '.join(partial)}."
-                                                                   if partial else ""), ""]
+                                                                   if partial else "")
+             + (f" No finished run yet, so not aggregated: {', '.join(absent)}." if absent else "")
+             + (" With one seed there is nothing to resample: each interval is the point itself."
+                if len(cfg.seeds) < 2 else ""), ""]
     if not complete:
         return lines
     lines += ["| policy | tasks | runs | IQM SR (%) [95 %] |", "|---|---|---|---|"]
