@@ -271,7 +271,7 @@ class CompositeBias(nn.Module):
         synergy = torch.cat([zeros(self.n_serial), self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
                              zeros(H - self.n_serial - self.n_synergy)])   # (H,) each, 0 on the global heads
         on_nodes = {'spatial': self.lambda_spatial * self.spatial_table[:, g.hop_distance],   # (H, N, N)
-                    'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3)}    # with contact (B, H, N, N)
+                    'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3)}    # (H, N, N); with contact (B, H, N, N)
         if pos is not None:
             gated_kernel = g.geometric_gate * self.rbf(pos)                 # (B, N, N)
             on_nodes['geometric'] = self.lambda_geometric * self.geometric_weight[:, None, None] * gated_kernel[:, None]
