@@ -2101,6 +2101,29 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
         ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
 
 
+def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
+    """`python -m tools.replay --checkpoint`: the policy's and the replay's frame-0 success and E_t are
+    those of ppo.evaluate on the same starts; lengths are within the episode, causes only for ended ones."""
+    from tools import replay as replay_tool
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    report = replay_tool.checkpoint_report(path, episodes=4)
+    policy, saved, env = ppo.load_for_eval(path, ppo.Args(eval=path))
+    for who, pol in (("policy", policy), ("replay", ppo.ReplayPolicy(policy.log_std))):
+        m = ppo.evaluate(pol, saved, 4, random_start=False)
+        assert report[who]["success_frame0_perturbed"] == m["success"]
+        assert report[who]["E_t_cm"] == pytest.approx(m["E_t"], rel=1e-6)
+        assert 0 < report[who]["mean_length_s"] <= env.num_frames / tasks.FPS
+        assert sum(report[who]["failure_causes"].values()) >= round(4 * (1 - m["success"]))
+    assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
+    assert "success_frame0_perturbed" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main(["--checkpoint", os.path.join(tiny_run, "missing.pt")])
+    assert exit_.value.code == 2 and "checkpoint not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main([])
+    assert exit_.value.code == 2 and "give a TASK or --checkpoint" in capsys.readouterr().err
+
+
 # ==============================================================================================
 # Hands: ArtiMANO, Shadow, Allegro, Inspire (one flag away), retargeting
 # ==============================================================================================
@@ -2197,7 +2220,6 @@ def test_retargeted_reference_fits_the_fingertips_and_replays_a_second(hand):
 # ==============================================================================================
 import xml.etree.ElementTree as ET  # noqa: E402
 
-import bench  # noqa: E402
 from tools import diagnostics, draw  # noqa: E402
 from tools import report as report_tool  # noqa: E402
 from tools import table as table_tool  # noqa: E402

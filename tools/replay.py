@@ -1,33 +1,39 @@
-"""The zero-action replay report for task authors: `python -m tools.replay TASK [--hand HAND] [--save F]`.
+"""The zero-action replay report for task authors, and the same facts for a trained policy.
+
+    python -m tools.replay TASK [--hand HAND] [--save F]    # a reference replayed with zero actions
+    python -m tools.replay --checkpoint RUN/checkpoint.pt    # a policy beside the replay, same starts
 
 Builds a task's reference, replays it with zero actions from perturbed frame 0 and from random
 start frames in the batched env, and prints what a task author checks: penetration, contact
-timing, replay success, tool error and failure causes. Tooling: it uses env.py and tasks/, and
-nothing imports it.
+timing, replay success, tool error and failure causes. With --checkpoint it rolls out the policy's
+mean actions and the zero-action replay from the same perturbed frame-0 starts and prints how long
+each holds on and why its episodes end. Tooling: it uses env.py, ppo.py and tasks/, and nothing
+imports it.
 """
 
 import argparse
 
 import numpy as np
+import torch
 
+import ppo
 import tasks
 from env import HANDS, Env
 
 
-def replay_report(task, hand="artimano", reference="demonstration", episodes=32):
-    """Build the reference and replay it with zero actions, one episode per env, from perturbed
-    frame 0 (start_perturbation) and from random start frames; returns a dict of facts."""
-    env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=reference, start_perturbation=True)
-    ref, K = env.ref, env.num_frames
+@torch.no_grad()
+def rollout_facts(env, act):
+    """First episode of each env from env.reset(), actions act(obs) -> (B, A): success, length,
+    tool error, tool-object contact and the failure causes of the episodes that ended early."""
+    K, B = env.num_frames, env.num_envs
     tool, obj = env.num_links, env.num_links + 1
-    touching = np.zeros((K, episodes), bool)  # tool-object contact per step, until the first reset
-    part_err = np.full((K, episodes), np.nan)
-    alive, succeeded, part_err_cm = np.ones(episodes, bool), np.zeros(episodes, bool), np.zeros(episodes)
-    length, causes = np.full(episodes, K - 1), {}
-    env.reset()
-    zeros = np.zeros((episodes, env.num_actions))
+    touching = np.zeros((K, B), bool)  # tool-object contact per step, until the first reset
+    part_err = np.full((K, B), np.nan)
+    alive, succeeded, part_err_cm = np.ones(B, bool), np.zeros(B, bool), np.zeros(B)
+    length, causes = np.full(B, K - 1), {}
+    obs = env.reset()
     for k in range(1, K):
-        obs, _, terminated, truncated, info = env.step(zeros)
+        obs, _, terminated, truncated, info = env.step(act(obs))
         final = info.get("final_obs", obs)  # the state before finished envs were reset
         touching[k] = final["contact"][:, tool, obj].numpy() & alive
         tool_pos = final["pos"][:, tool].numpy()
@@ -44,20 +50,45 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
         if not alive.any():
             break
     contact_frames = np.nonzero(touching.any(1))[0]
-    in_contact = ref["part_dist"] <= 0
     return {
-        "reference": env.reference, "frames": K, **tasks.penetration_report(ref), "preload": ref["preload"],
-        "reference_contact_s": float(in_contact.sum() / tasks.FPS),
-        "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
-        "replay_success_frame0_perturbed": float(succeeded.mean()),
-        "replay_success_random_start": replay_success(task, hand, reference, episodes),
-        "replay_mean_length_s": float(length.mean() / tasks.FPS), "replay_E_t_cm": float(part_err_cm.mean()),
-        "replay_first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
-        "replay_contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
-        "replay_tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), K - 1)]) * 100)
-                                        for s in (1, 2)],
+        "success_frame0_perturbed": float(succeeded.mean()),
+        "mean_length_s": float(length.mean() / tasks.FPS), "E_t_cm": float(part_err_cm.mean()),
+        "first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
+        "contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
+        "tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), K - 1)]) * 100) for s in (1, 2)],
         "failure_causes": {k: v for k, v in causes.items() if v}, "diverged": env.diverged_total,
     }
+
+
+def zero_actions(env):
+    return lambda obs: np.zeros((env.num_envs, env.num_actions))
+
+
+def replay_report(task, hand="artimano", reference="demonstration", episodes=32):
+    """Build the reference and replay it with zero actions, one episode per env, from perturbed
+    frame 0 (start_perturbation) and from random start frames; returns a dict of facts."""
+    env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=reference, start_perturbation=True)
+    ref = env.ref
+    in_contact = ref["part_dist"] <= 0
+    facts = {"replay_" + k: v for k, v in rollout_facts(env, zero_actions(env)).items()}
+    return {
+        "reference": env.reference, "frames": env.num_frames, **tasks.penetration_report(ref), "preload": ref["preload"],
+        "reference_contact_s": float(in_contact.sum() / tasks.FPS),
+        "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
+        "replay_success_random_start": replay_success(task, hand, reference, episodes), **facts,
+    }
+
+
+def checkpoint_report(path, episodes=64, seed=1234):
+    """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
+    frame-0 starts (the env seed of ppo.evaluate); returns {"policy": facts, "replay": facts}."""
+    policy, args, _ = ppo.load_for_eval(path, ppo.Args(eval=path, eval_episodes=episodes, threads=1))
+    out = {}
+    for who in ("policy", "replay"):
+        env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=False, start_perturbation=True)
+        act = (lambda obs: policy(obs)[0].clamp(-1, 1)) if who == "policy" else zero_actions(env)
+        out[who] = rollout_facts(env, act)
+    return out
 
 
 def replay_success(task, hand, reference, episodes, seed=1234):
@@ -75,20 +106,28 @@ def replay_success(task, hand, reference, episodes, seed=1234):
 def main(argv=None):
     """The command line of `python -m tools.replay TASK`."""
     parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
-    parser.add_argument("task", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
+    parser.add_argument("task", nargs="?", default="", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
     parser.add_argument("--hand", default="artimano", help=f"hand model ({', '.join(HANDS)})")
     parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
     parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
+    parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead")
     cli = parser.parse_args(argv)
+    if not cli.task and not cli.checkpoint:
+        parser.error("give a TASK or --checkpoint RUN/checkpoint.pt")
     try:
+        if cli.checkpoint:
+            report = checkpoint_report(cli.checkpoint, cli.episodes)
+            for key in report["policy"]:
+                print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'][key]}")
+            return
         for key, value in replay_report(cli.task, cli.hand, cli.reference, cli.episodes).items():
             print(f"{key:32s} {value}")
         if cli.save:
             task = tasks.get(cli.task)
             tasks.save_reference_file(cli.save, task, cli.hand, tasks.load_reference(task, cli.hand, cli.reference))
             print(f"reference written to {cli.save}")
-    except ValueError as e:
+    except (ValueError, ppo.UsageError) as e:
         parser.exit(2, f"error: {e}\n")
 
 
