@@ -2103,7 +2103,8 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
 
 def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     """`python -m tools.replay --checkpoint`: the policy's and the replay's frame-0 success and E_t are
-    those of ppo.evaluate on the same starts; lengths are within the episode, causes only for ended ones."""
+    those of ppo.evaluate on the same starts, on its own task and zero-shot on another; lengths are within
+    the episode, causes only for ended ones."""
     from tools import replay as replay_tool
     path = os.path.join(tiny_run, "checkpoint.pt")
     report = replay_tool.checkpoint_report(path, episodes=4)
@@ -2116,6 +2117,11 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
         assert sum(report[who]["failure_causes"].values()) >= round(4 * (1 - m["success"]))
     assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
     assert "success_frame0_perturbed" in capsys.readouterr().out
+    zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
+    _, scoop_args, _ = ppo.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
+    scoop = ppo.evaluate(ppo.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
+    assert zero_shot["replay"]["E_t_cm"] == pytest.approx(scoop["E_t"], rel=1e-6)   # scoop_bowl's replay ...
+    assert abs(zero_shot["replay"]["E_t_cm"] - report["replay"]["E_t_cm"]) > 1e-3      # ... not spread_bread's
     with pytest.raises(SystemExit) as exit_:
         replay_tool.main(["--checkpoint", os.path.join(tiny_run, "missing.pt")])
     assert exit_.value.code == 2 and "checkpoint not found" in capsys.readouterr().err

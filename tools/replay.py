@@ -2,6 +2,7 @@
 
     python -m tools.replay TASK [--hand HAND] [--save F]    # a reference replayed with zero actions
     python -m tools.replay --checkpoint RUN/checkpoint.pt    # a policy beside the replay, same starts
+    python -m tools.replay cut_apple --checkpoint RUN/checkpoint.pt   # ... on another task (zero-shot)
 
 Builds a task's reference, replays it with zero actions from perturbed frame 0 and from random
 start frames in the batched env, and prints what a task author checks: penetration, contact
@@ -79,10 +80,13 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
     }
 
 
-def checkpoint_report(path, episodes=64, seed=1234):
+def checkpoint_report(path, episodes=64, seed=1234, task=""):
     """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
-    frame-0 starts (the env seed of ppo.evaluate); returns {"policy": facts, "replay": facts}."""
-    policy, args, _ = ppo.load_for_eval(path, ppo.Args(eval=path, eval_episodes=episodes, threads=1))
+    frame-0 starts (the env seed of ppo.evaluate), on its own task or on `task` (zero-shot, as
+    `ppo.py --eval CKPT --task T`); returns {"policy": facts, "replay": facts}."""
+    explicit = ("task",) if task else ()
+    cli = ppo.Args(eval=path, eval_episodes=episodes, threads=1, **({"task": task} if task else {}))
+    policy, args, _ = ppo.load_for_eval(path, cli, explicit)
     out = {}
     for who in ("policy", "replay"):
         env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=False, start_perturbation=True)
@@ -111,13 +115,13 @@ def main(argv=None):
     parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
     parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
-    parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead")
+    parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead (on TASK if given)")
     cli = parser.parse_args(argv)
     if not cli.task and not cli.checkpoint:
         parser.error("give a TASK or --checkpoint RUN/checkpoint.pt")
     try:
         if cli.checkpoint:
-            report = checkpoint_report(cli.checkpoint, cli.episodes)
+            report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task)
             for key in report["policy"]:
                 print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'][key]}")
             return
