@@ -115,7 +115,7 @@ def main(argv=None):
     parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
     parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
-    parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead (on TASK if given)")
+    parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead (its hand and reference; on TASK if given)")
     cli = parser.parse_args(argv)
     if not cli.task and not cli.checkpoint:
         parser.error("give a TASK or --checkpoint RUN/checkpoint.pt")
