@@ -62,7 +62,9 @@ def rollout_facts(env, act):
 
 
 def zero_actions(env):
-    return lambda obs: np.zeros((env.num_envs, env.num_actions))
+    """act(obs) of the zero-action replay: the reference itself, one (B, A) array for every step."""
+    zeros = np.zeros((env.num_envs, env.num_actions))
+    return lambda obs: zeros
 
 
 def replay_report(task, hand="artimano", reference="demonstration", episodes=32):
@@ -84,9 +86,8 @@ def checkpoint_report(path, episodes=64, seed=1234, task=""):
     """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
     frame-0 starts (the env seed of ppo.evaluate), on its own task or on `task` (zero-shot, as
     `ppo.py --eval CKPT --task T`); returns {"policy": facts, "replay": facts}."""
-    explicit = ("task",) if task else ()
-    cli = ppo.Args(eval=path, eval_episodes=episodes, threads=1, **({"task": task} if task else {}))
-    policy, args, _ = ppo.load_for_eval(path, cli, explicit)
+    cli = ppo.Args(eval=path, threads=1, task=task or ppo.Args.task)
+    policy, args, _ = ppo.load_for_eval(path, cli, explicit=("task",) if task else ())
     out = {}
     for who in ("policy", "replay"):
         env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=False, start_perturbation=True)

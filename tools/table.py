@@ -672,6 +672,11 @@ def table_markdown(cfg, rows, results):
     return "\n".join(lines)
 
 
+def stratum(task, hand):
+    """The aggregate's name of one (task, hand) stratum, as its text prints it."""
+    return f"{task} ({hand})"
+
+
 def headline_scores(cfg, results, policy):
     """{task: SR from perturbed frame 0 with mean actions, per finished seed} of one policy (Artimano
     and every other hand of the table: each (task, hand) is one stratum)."""
@@ -679,7 +684,7 @@ def headline_scores(cfg, results, policy):
     for run, result in sorted(results.items(), key=lambda item: item[0].seed):
         if run.policy == policy:
             value = metric_of(result["evaluation"], "policy", "mean", "frame0", "success")
-            scores.setdefault(f"{run.task} ({run.hand})", []).append(value)
+            scores.setdefault(stratum(run.task, run.hand), []).append(value)
     return scores
 
 
@@ -692,7 +697,7 @@ def aggregate_markdown(cfg, results):
     scores = {p: s for p, s in scores.items() if s}
     if not scores:
         return []
-    strata = [f"{task} ({hand})" for task in cfg.tasks for hand in cfg.hands]   # headline_scores' keys, table order
+    strata = [stratum(task, hand) for task in cfg.tasks for hand in cfg.hands]   # in table order
     complete = [t for t in strata if all(len(s.get(t, [])) == len(cfg.seeds) for s in scores.values())]
     absent = [p for p in cfg.policies if p not in scores]
     partial = [f"{t}: {sum(len(s.get(t, [])) for s in scores.values())} of {len(cfg.seeds) * len(scores)} runs"
