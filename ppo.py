@@ -482,11 +482,9 @@ def train(args):
     run = setup_run(args)
     args, comm, state, policy, env = run.args, run.comm, run.state, run.policy, run.env
     ckpt_path, csv_path = os.path.join(run.run_dir, "checkpoint.pt"), os.path.join(run.run_dir, "progress.csv")
-    if comm.main and (not run.resumed or not os.path.exists(csv_path)):
-        with open(csv_path, "w", newline="") as f:
-            csv.writer(f).writerow(COLUMNS)
-    if comm.main:
-        keep_curve_rows(os.path.join(run.run_dir, "curve.csv"), state["curve_points"])
+    if comm.main:   # the rows of the iterations and checks the checkpoint holds (none for a fresh run)
+        keep_rows(csv_path, state["iteration"], COLUMNS)
+        keep_rows(os.path.join(run.run_dir, "curve.csv"), state["curve_points"])
 
     def save():
         if comm.main:
@@ -560,18 +558,18 @@ def curve_checks(policy, args, state, run_dir):
               f"perturbed frame 0 (mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
 
 
-def keep_curve_rows(path, count):
-    """curve.csv with its first `count` checks only: a fresh run (count 0) starts it anew, a resumed
-    run drops checks made after its checkpoint (they are made again)."""
-    if not os.path.exists(path):
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))[1:count + 1]
-    if count == 0:
+def keep_rows(path, count, header=()):
+    """A run's CSV with its header and first `count` rows only: a resumed run drops the rows written
+    after its checkpoint (they are made again, not logged twice); a fresh run (count 0) starts it
+    anew, as `header` alone (empty: no file)."""
+    lines = []
+    if os.path.exists(path):
+        with open(path, newline="") as f:
+            lines = list(csv.reader(f))[:count + 1] if count else []
         os.remove(path)
-        return
-    with open(path, "w", newline="") as f:
-        csv.writer(f).writerows([CURVE_COLUMNS] + rows)
+    if lines or header:
+        with open(path, "w", newline="") as f:
+            csv.writer(f).writerows(lines or [list(header)])
 
 
 def seconds_left(state, args):
@@ -924,27 +922,22 @@ def resolve_precision(precision, device="cpu"):
 
 def git_commit():
     """The checkout's commit ('+dirty' when tracked files differ from it), or 'unknown'."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=here, capture_output=True, text=True,
-                                timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True,
-                               text=True, timeout=10, check=True).stdout.strip()
+    try:   # --exclude=*: the commit itself, never a tag's name
+        done = subprocess.run(["git", "describe", "--always", "--abbrev=12", "--dirty=+dirty", "--exclude=*"],
+                              cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-    return commit + ("+dirty" if dirty else "") if commit else "unknown"
+    return (done.returncode == 0 and done.stdout.strip()) or "unknown"
 
 
 def cpu_model():
     """The CPU's model name (Linux: /proc/cpuinfo), else what platform reports."""
     try:
         with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
     except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
+        names = []
+    return (names or [platform.processor() or platform.machine() or "unknown"])[0]
 
 
 def provenance(args, precision_why=""):

@@ -1684,9 +1684,13 @@ def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path
 
 
 def test_resume_continues_the_count_budget_and_csv(tiny_run, tmp_path):
+    """A resumed run goes on counting steps and seconds, and logs each iteration once: the rows
+    written after its checkpoint are dropped (they are made again)."""
     run = str(tmp_path / "copy")
     shutil.copytree(tiny_run, run)
     first = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
+    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # an iteration logged, then killed
+        csv.writer(f).writerow([3, 96] + [0] * (len(ppo.COLUMNS) - 2))    # before its checkpoint: made again
     assert ppo.main(["--resume", run, "--steps", "96", "--no-eval"]) == 0
     state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
     assert state["env_steps"] == 96 and state["iteration"] == 3 and state["seconds"] > first["seconds"]
