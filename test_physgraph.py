@@ -2300,6 +2300,20 @@ def _fake_progress(run_dir, env_steps, seconds):
                              "success_rate": 0.1 * (i + 1), "env_reward": 10.0 + i, "kl_per_epoch": "0.1 0.1"})
 
 
+def test_table_reads_an_iteration_logged_twice_once_as_its_later_row(tmp_path):
+    """A run resumed from its iteration-1 checkpoint after logging iterations 2 and 3 (ppo.py
+    before it kept only the checkpoint's rows) logged 2 and 3 twice: the later rows count."""
+    _fake_progress(str(tmp_path), [10, 20, 30, 21, 31, 41], [1, 2, 3, 2.5, 3.5, 4.5])
+    rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
+    with open(tmp_path / "progress.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, ppo.COLUMNS)
+        writer.writeheader()
+        writer.writerows({**r, "iteration": i} for r, i in zip(rows, [1, 2, 3, 2, 3, 4]))
+    progress = table_tool.read_progress(str(tmp_path))
+    assert progress["iteration"] == [1, 2, 3, 4] and progress["env_steps"] == [10, 21, 31, 41]
+    assert progress["seconds"] == [1, 2.5, 3.5, 4.5]
+
+
 def test_table_takes_mean_and_sample_std_over_seeds_marks_the_best_and_shows_the_paper(tmp_path):
     cfg = _table(tmp_path, "--policies", "physgraph,mlp", "--seeds", "0,1,2")
     for seed, (sr, e_t) in enumerate([(1.0, 1.0), (0.5, 2.0), (0.75, 3.0)]):

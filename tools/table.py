@@ -229,14 +229,16 @@ def read_evaluation(run_dir):
 
 def read_progress(run_dir):
     """progress.csv as a dict of float columns (env_steps, success_rate, env_reward, seconds, ...);
-    empty lists where the run has no rows yet."""
+    empty lists where the run has no rows yet. An iteration logged twice (a run resumed before
+    ppo.py kept only its checkpoint's rows) counts once, as its later row: the training that was kept."""
     path = os.path.join(run_dir, "progress.csv")
     columns = {c: [] for c in ppo.COLUMNS if c != "kl_per_epoch"}
     if os.path.isfile(path):
         with open(path, newline="") as f:
-            for row in csv.DictReader(f):
-                for c in columns:
-                    columns[c].append(float(row[c]) if row.get(c) not in (None, "") else math.nan)
+            rows = {row["iteration"]: row for row in csv.DictReader(f)}    # the later row of an iteration
+        for row in sorted(rows.values(), key=lambda r: int(r["iteration"])):
+            for c in columns:
+                columns[c].append(float(row[c]) if row.get(c) not in (None, "") else math.nan)
     return columns
 
 
