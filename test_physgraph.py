@@ -2304,7 +2304,8 @@ def test_table_reads_an_iteration_logged_twice_once_as_its_later_row(tmp_path):
     """A run resumed from its iteration-1 checkpoint after logging iterations 2 and 3 (ppo.py
     before it kept only the checkpoint's rows) logged 2 and 3 twice: the later rows count."""
     _fake_progress(str(tmp_path), [10, 20, 30, 21, 31, 41], [1, 2, 3, 2.5, 3.5, 4.5])
-    rows = list(csv.DictReader(open(tmp_path / "progress.csv")))
+    with open(tmp_path / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
     with open(tmp_path / "progress.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, ppo.COLUMNS)
         writer.writeheader()
