@@ -17,6 +17,7 @@ hand-computed numbers. How each stage works and why: docs/training.md ("The loop
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -482,9 +483,8 @@ def train(args):
     run = setup_run(args)
     args, comm, state, policy, env = run.args, run.comm, run.state, run.policy, run.env
     ckpt_path, csv_path = os.path.join(run.run_dir, "checkpoint.pt"), os.path.join(run.run_dir, "progress.csv")
-    if comm.main:   # the rows of the iterations and checks the checkpoint holds (none for a fresh run)
-        keep_rows(csv_path, state["iteration"], COLUMNS)
-        keep_rows(os.path.join(run.run_dir, "curve.csv"), state["curve_points"])
+    if comm.main:
+        keep_logged(run.run_dir, state)
 
     def save():
         if comm.main:
@@ -558,18 +558,42 @@ def curve_checks(policy, args, state, run_dir):
               f"perturbed frame 0 (mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
 
 
-def keep_rows(path, count, header=()):
-    """A run's CSV with its header and first `count` rows only: a resumed run drops the rows written
-    after its checkpoint (they are made again, not logged twice); a fresh run (count 0) starts it
-    anew, as `header` alone (empty: no file)."""
-    lines = []
-    if os.path.exists(path):
-        with open(path, newline="") as f:
-            lines = list(csv.reader(f))[:count + 1] if count else []
-        os.remove(path)
-    if lines or header:
-        with open(path, "w", newline="") as f:
-            csv.writer(f).writerows(lines or [list(header)])
+def kept_rows(rows, iteration=lambda row: int(row[0])):
+    """The rows of a run's progress log that its training kept: a resumed run logs again from the
+    iteration after its checkpoint, so a row logged again drops the earlier rows from its iteration on."""
+    kept = []
+    for row in rows:
+        while kept and iteration(kept[-1]) >= iteration(row):
+            kept.pop()
+        kept.append(row)
+    return kept
+
+
+def keep_logged(run_dir, state):
+    """progress.csv and curve.csv with the rows of the iterations and checks the checkpoint holds
+    only (none for a fresh run: progress.csv a header, no curve.csv), so a resumed run logs each once."""
+    progress, curve = os.path.join(run_dir, "progress.csv"), os.path.join(run_dir, "curve.csv")
+    iterations = [row for row in kept_rows(csv_rows(progress)) if int(row[0]) <= state["iteration"]]
+    write_atomic(progress, csv_text([COLUMNS] + iterations))
+    checks = csv_rows(curve)[:state["curve_points"]]
+    if checks:
+        write_atomic(curve, csv_text([CURVE_COLUMNS] + checks))
+    elif os.path.exists(curve):
+        os.remove(curve)
+
+
+def csv_rows(path):
+    """A CSV file's rows after its header ([] without the file)."""
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.reader(f))[1:]
+
+
+def csv_text(rows):
+    out = io.StringIO()
+    csv.writer(out).writerows(rows)
+    return out.getvalue()
 
 
 def seconds_left(state, args):
@@ -768,7 +792,7 @@ def evaluation_table(policy, args, label, run_dir=None, prov=None):
 
 def write_atomic(path, text):
     """Write a text file through a temporary file and a rename: readers never see half of it."""
-    with open(path + ".tmp", "w") as f:
+    with open(path + ".tmp", "w", newline="") as f:   # newline="": text (and CSV) lines as given
         f.write(text)
     os.replace(path + ".tmp", path)
 

@@ -1689,14 +1689,16 @@ def test_resume_continues_the_count_budget_and_csv(tiny_run, tmp_path):
     run = str(tmp_path / "copy")
     shutil.copytree(tiny_run, run)
     first = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
-    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # an iteration logged, then killed
-        csv.writer(f).writerow([3, 96] + [0] * (len(ppo.COLUMNS) - 2))    # before its checkpoint: made again
+    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # the log of an older resume (2 again)
+        writer = csv.DictWriter(f, ppo.COLUMNS)                             # and an iteration lost with a kill
+        writer.writerows({**{c: 0 for c in ppo.COLUMNS}, "iteration": i, "env_steps": 32 * i, "seconds": -i}
+                         for i in (2, 3))
     assert ppo.main(["--resume", run, "--steps", "96", "--no-eval"]) == 0
     state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
     assert state["env_steps"] == 96 and state["iteration"] == 3 and state["seconds"] > first["seconds"]
     with open(os.path.join(run, "progress.csv")) as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96]
+    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96] and float(rows[1]["seconds"]) == -2   # the later 2
     assert float(rows[-1]["seconds"]) == pytest.approx(state["seconds"])   # minutes counted over the whole run
 
 
@@ -1834,6 +1836,11 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
         curve = list(csv.DictReader(f))
     # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
     assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
+    with open(os.path.join(runs["2"][2], "curve.csv"), "a", newline="") as f:   # a check the checkpoint lacks
+        csv.writer(f).writerow([128, 1.25, 0.5, 1.0, 2])
+    assert ppo.main(["--resume", runs["2"][2], "--no-eval"]) == 0                # nothing left: only the logs
+    with open(os.path.join(runs["2"][2], "curve.csv")) as f:
+        assert list(csv.DictReader(f)) == curve
     assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
     # the same folder trained again on purpose: its curve.csv is the new run's alone
     assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", "1", "--no-report", "--overwrite",
@@ -2300,19 +2307,20 @@ def _fake_progress(run_dir, env_steps, seconds):
                              "success_rate": 0.1 * (i + 1), "env_reward": 10.0 + i, "kl_per_epoch": "0.1 0.1"})
 
 
-def test_table_reads_an_iteration_logged_twice_once_as_its_later_row(tmp_path):
-    """A run resumed from its iteration-1 checkpoint after logging iterations 2 and 3 (ppo.py
-    before it kept only the checkpoint's rows) logged 2 and 3 twice: the later rows count."""
-    _fake_progress(str(tmp_path), [10, 20, 30, 21, 31, 41], [1, 2, 3, 2.5, 3.5, 4.5])
+def test_table_reads_a_resumed_log_as_the_training_that_was_kept(tmp_path):
+    """Iterations 1-5, then a resume from the iteration-3 checkpoint that logged 4-5 and died,
+    then another from the same checkpoint that went on to 6 (ppo.py before it kept only the
+    checkpoint's rows): the rows of the last resume count from iteration 4 on."""
+    iterations = [1, 2, 3, 4, 5, 4, 5, 4, 5, 6]
+    _fake_progress(str(tmp_path), list(range(len(iterations))), list(range(len(iterations))))
     with open(tmp_path / "progress.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     with open(tmp_path / "progress.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, ppo.COLUMNS)
         writer.writeheader()
-        writer.writerows({**r, "iteration": i} for r, i in zip(rows, [1, 2, 3, 2, 3, 4]))
+        writer.writerows({**r, "iteration": i} for r, i in zip(rows, iterations))
     progress = table_tool.read_progress(str(tmp_path))
-    assert progress["iteration"] == [1, 2, 3, 4] and progress["env_steps"] == [10, 21, 31, 41]
-    assert progress["seconds"] == [1, 2.5, 3.5, 4.5]
+    assert progress["iteration"] == [1, 2, 3, 4, 5, 6] and progress["env_steps"] == [0, 1, 2, 7, 8, 9]
 
 
 def test_table_takes_mean_and_sample_std_over_seeds_marks_the_best_and_shows_the_paper(tmp_path):

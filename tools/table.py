@@ -229,14 +229,14 @@ def read_evaluation(run_dir):
 
 def read_progress(run_dir):
     """progress.csv as a dict of float columns (env_steps, success_rate, env_reward, seconds, ...);
-    empty lists where the run has no rows yet. An iteration logged twice (a run resumed before
-    ppo.py kept only its checkpoint's rows) counts once, as its later row: the training that was kept."""
+    empty lists where the run has no rows yet. Of an iteration logged twice (a run resumed before
+    ppo.py kept only its checkpoint's rows) the row of the training that was kept (ppo.kept_rows)."""
     path = os.path.join(run_dir, "progress.csv")
     columns = {c: [] for c in ppo.COLUMNS if c != "kl_per_epoch"}
     if os.path.isfile(path):
         with open(path, newline="") as f:
-            rows = {row["iteration"]: row for row in csv.DictReader(f)}    # the later row of an iteration
-        for row in sorted(rows.values(), key=lambda r: int(r["iteration"])):
+            rows = ppo.kept_rows(list(csv.DictReader(f)), lambda row: int(row["iteration"]))
+        for row in rows:
             for c in columns:
                 columns[c].append(float(row[c]) if row.get(c) not in (None, "") else math.nan)
     return columns
