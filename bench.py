@@ -26,7 +26,7 @@ import torch
 
 import physgraph
 import ppo
-from tools import table
+from tools import evaluate, table
 from tools.diagnostics import measure_biases
 
 
@@ -231,7 +231,7 @@ def bench_train(policy_name, preset="cpu", iterations=3, task="spread_bread", re
 
 def bench_bias(checkpoint, envs=16, steps=96):
     """measure_biases of a checkpoint's policy, printed."""
-    trained, args, e = ppo.load_for_eval(checkpoint, ppo.Args())
+    trained, args, e = evaluate.load_for_eval(checkpoint, ppo.Args())
     if args.policy == "mlp":
         raise ppo.UsageError("the MLP has no bias or attention to measure")
     measured = measure_biases(trained, args, e, envs, steps)

@@ -16,12 +16,13 @@ import torch
 
 import ppo
 import tasks
+from tools.evaluate import load_for_eval
 
 
 def play(path, args, explicit=()):
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         raise ppo.UsageError("--play needs a display (no DISPLAY is set); use --eval for numbers instead")
-    policy, saved, _ = ppo.load_for_eval(path, args, explicit)
+    policy, saved, _ = load_for_eval(path, args, explicit)
     env = ppo.open_env(saved, num_envs=1, random_start=False)
     obs = env.reset()
     shown = env.data(0)  # the viewer's copy of env 0

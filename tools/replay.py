@@ -19,6 +19,7 @@ import torch
 
 import ppo
 import tasks
+from tools import evaluate
 from env import HANDS, Env
 
 
@@ -84,10 +85,10 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
 
 def checkpoint_report(path, episodes=64, seed=1234, task=""):
     """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
-    frame-0 starts (the env seed of ppo.evaluate), on its own task or on `task` (zero-shot, as
+    frame-0 starts (the env seed of tools.evaluate), on its own task or on `task` (zero-shot, as
     `ppo.py --eval CKPT --task T`); returns {"policy": facts, "replay": facts}."""
     cli = ppo.Args(eval=path, threads=1, task=task or ppo.Args.task)
-    policy, args, _ = ppo.load_for_eval(path, cli, explicit=("task",) if task else ())
+    policy, args, _ = evaluate.load_for_eval(path, cli, explicit=("task",) if task else ())
     out = {}
     for who in ("policy", "replay"):
         env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=False, start_perturbation=True)

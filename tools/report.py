@@ -21,6 +21,7 @@ import physgraph
 import ppo
 import tasks
 from tools.diagnostics import acting_layer, head_groups, measure_biases
+from tools.evaluate import ReplayPolicy, load_for_eval
 from tools.draw import DIVERGING, MAP_CELL, SEQUENTIAL, heatmap_svg, png_bytes, png_uri, svg_line_chart
 from tools.table import read_evaluation, read_progress, trained_steps
 
@@ -205,7 +206,7 @@ def report_curves(progress):
 
 
 def report_evaluation(run_dir):
-    """evaluation.md of the run (ppo.evaluation_table) as an HTML table, with its settings."""
+    """evaluation.md of the run (tools/evaluate.py) as an HTML table, with its settings."""
     md, evaluation = os.path.join(run_dir, "evaluation.md"), read_evaluation(run_dir)
     if not os.path.isfile(md):
         return "<p>No evaluation.md in the run folder (trained with --no-eval).</p>"
@@ -364,7 +365,7 @@ def write_report(run_dir, policy, args):
         episodes[label] = mean_action_episode(policy, args, render=not reason)
         reason = reason or episodes[label]["renderer"]
     if not reason:
-        episodes["zero-action replay"] = mean_action_episode(ppo.ReplayPolicy(policy.log_std), args)
+        episodes["zero-action replay"] = mean_action_episode(ReplayPolicy(policy.log_std), args)
     progress = read_progress(run_dir)
     sections = (("curves", "Learning curves", report_curves(progress)),
                 ("evaluation", "Evaluation", report_evaluation(run_dir)),
@@ -393,7 +394,7 @@ def main(argv=None):
         print(usage, file=sys.stderr)
         return 2
     try:
-        policy, args, _ = ppo.load_for_eval(os.path.join(argv[0], "checkpoint.pt"), ppo.Args())
+        policy, args, _ = load_for_eval(os.path.join(argv[0], "checkpoint.pt"), ppo.Args())
         print(f"report {write_report(argv[0], policy, args)}", flush=True)
     except ppo.UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

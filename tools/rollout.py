@@ -13,6 +13,7 @@ import numpy as np
 import ppo
 import tasks
 from tools.draw import apng_bytes
+from tools.evaluate import ReplayPolicy, load_for_eval
 from tools.report import gl_unavailable, mean_action_episode
 
 ROLLOUT_SIZE = (150, 200)      # px (height, width) of each of the two pictures
@@ -42,9 +43,9 @@ def hold_and_mark(episode, steps):
 
 def rollout_png(checkpoint, every=ROLLOUT_EVERY, size=ROLLOUT_SIZE):
     """The APNG bytes, and one line on how each episode ended."""
-    policy, args, _ = ppo.load_for_eval(checkpoint, ppo.Args())
+    policy, args, _ = load_for_eval(checkpoint, ppo.Args())
     episodes = {who: mean_action_episode(acting, args, every=every, size=size, view=ROLLOUT_VIEW)
-                for who, acting in ((args.policy, policy), ("zero-action replay", ppo.ReplayPolicy(policy.log_std)))}
+                for who, acting in ((args.policy, policy), ("zero-action replay", ReplayPolicy(policy.log_std)))}
     reason = next((e["renderer"] for e in episodes.values() if e["renderer"]), None)
     if reason:
         raise ppo.UsageError(f"no frames: {reason}")

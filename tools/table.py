@@ -26,7 +26,7 @@ import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco 
 
 import ppo
 import tasks
-from tools import stats
+from tools import evaluate, stats
 from tools.draw import CHART_PALETTE, svg_line_chart, svg_panels
 
 
@@ -229,13 +229,12 @@ def read_evaluation(run_dir):
 
 def read_progress(run_dir):
     """progress.csv as a dict of float columns (env_steps, success_rate, env_reward, seconds, ...);
-    empty lists where the run has no rows yet. Of an iteration logged twice (a run resumed before
-    ppo.py kept only its checkpoint's rows) the row of the training that was kept (ppo.kept_rows)."""
+    empty lists where the run has no rows yet."""
     path = os.path.join(run_dir, "progress.csv")
     columns = {c: [] for c in ppo.COLUMNS if c != "kl_per_epoch"}
     if os.path.isfile(path):
         with open(path, newline="") as f:
-            rows = ppo.kept_rows(list(csv.DictReader(f)), lambda row: int(row["iteration"]))
+            rows = list(csv.DictReader(f))
         for row in rows:
             for c in columns:
                 columns[c].append(float(row[c]) if row.get(c) not in (None, "") else math.nan)
@@ -243,7 +242,7 @@ def read_progress(run_dir):
 
 
 def read_curve(run_dir):
-    """curve.csv (ppo.curve_checks) as {"env_steps", "budget_share", "success", "E_t"} float
+    """curve.csv (tools/evaluate.py, from the run's snapshots) as {"env_steps", "budget_share", "success", "E_t"} float
     lists, or None where the run has no curve checks."""
     path = os.path.join(run_dir, "curve.csv")
     if not os.path.isfile(path):
@@ -433,7 +432,7 @@ def zero_shot_targets(task):
 
 
 def evaluate_zero_shot(cfg):
-    """Every finished run of a task with zero-shot variants, evaluated (ppo.evaluation_rows: the
+    """Every finished run of a task with zero-shot variants, evaluated (tools.evaluate.evaluation_rows: the
     policy beside the target's zero-action replay floors) on each variant into
     RUN_DIR/zeroshot_<target>.json; runs that have one are skipped."""
     for run, result in collect_results(cfg).items():
@@ -443,8 +442,8 @@ def evaluate_zero_shot(cfg):
                 continue
             t0 = time.time()
             want = dataclasses.replace(ppo.Args(), task=target, eval_episodes=cfg.eval_episodes)
-            policy, saved, _ = ppo.load_for_eval(os.path.join(cfg.run_dir(run), "checkpoint.pt"), want, {"task"})
-            rows = ppo.evaluation_rows(policy, saved)
+            policy, saved, _ = evaluate.load_for_eval(os.path.join(cfg.run_dir(run), "checkpoint.pt"), want, {"task"})
+            rows = evaluate.evaluation_rows(policy, saved)
             ppo.write_atomic(path, json.dumps({"source": run.task, "task": target, "hand": run.hand, "policy": run.policy,
                                                "seed": run.seed, "eval_episodes": cfg.eval_episodes, "rows": rows,
                                                "provenance": ppo.provenance(saved, "the checkpoint's")}, indent=1))

@@ -1,0 +1,184 @@
+"""The evaluation of a trained policy: SR, E_t, E_r, E_j, E_ft beside the zero-action replay, and
+the learning curve of a run from its snapshot checkpoints.
+
+    python -m tools.evaluate RUN_DIR                    # evaluation.json/.md and curve.csv (ppo.py runs it)
+    python -m tools.evaluate --eval RUN/checkpoint.pt   # the table only (also `python ppo.py --eval ...`)
+
+Flags are ppo.py's (--eval-episodes, --task for a zero-shot variant, --device, --threads). Every
+evaluation steps envs of its own with a fixed seed: the policy's mean (or sampled) actions from
+perturbed frame 0 and from random start frames, one episode per env.
+"""
+import csv
+import dataclasses
+import io
+import json
+import os
+import sys
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+import ppo
+
+EVAL_SEED = 1234   # env seed of every evaluation: the same starts for every policy and for the replay
+EVALUATION_ROWS = (  # (actions, policy, sample): the policy beside its floors
+    ("mean", "policy", False), ("mean", "replay", False), ("sampled", "policy", True), ("sampled", "replay", True))
+EVALUATION_STARTS = (("frame0", False), ("random", True))   # (start, random_start); frame 0 is perturbed
+CURVE_COLUMNS = ["env_steps", "budget_share", "success", "E_t", "episodes"]
+
+
+class ReplayPolicy(nn.Module):
+    """Zero residual actions, i.e. the reference itself; with `log_std` and sampling, the reference
+    plus the same action noise as a policy of that log_std."""
+
+    def __init__(self, log_std):
+        super().__init__()
+        self.register_buffer("log_std", log_std.detach().clone())
+
+    def forward(self, obs):
+        batch = obs["tokens"].shape[0]
+        return obs["tokens"].new_zeros(batch, len(self.log_std)), self.log_std, obs["tokens"].new_zeros(batch)
+
+
+def load_for_eval(path, args, explicit=()):
+    """The policy of a checkpoint with the run's own Args; flags given explicitly (task, hand,
+    policy, ...) must match it. Returns (policy, its Args, a one-env Env)."""
+    ckpt = ppo.load_checkpoint(path)
+    overrides = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "precision", "tokens")
+                 if k in explicit}
+    saved = ppo.Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
+                        "eval_episodes": args.eval_episodes, "threads": args.threads})
+    ppo.validate(saved)
+    saved = dataclasses.replace(saved, precision=ppo.resolve_precision(saved.precision, args.device)[0])
+    env = ppo.open_env(saved, num_envs=1)
+    ppo.check_compatible(ckpt, saved, env, path, other_task_ok="task" in explicit)
+    policy = ppo.make_policy(saved.policy, env, **ppo.policy_options(saved))
+    policy.load_state_dict(ckpt["policy"])
+    return policy.to(torch.device(args.device)).eval(), saved, env
+
+
+@torch.no_grad()
+def evaluate(policy, args, episodes, random_start, seed=EVAL_SEED, sample=False):
+    """Mean metrics over `episodes` episodes (the first of every env): success, E_t, E_r, E_j, E_ft
+    and return (the sum of the env's rewards over the episode), with the policy's mean actions or,
+    with `sample`, actions drawn from it as in training."""
+    env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=random_start,
+                       start_perturbation=not random_start)  # frame 0: perturbed starts, so SR is a rate
+    obs, device = env.reset(), torch.device(args.device)
+    generator = torch.Generator(device).manual_seed(seed)
+    keys = ("success", "E_t", "E_r", "E_j", "E_ft")
+    metrics, episode_return = {k: np.zeros(episodes) for k in keys}, np.zeros(episodes)
+    running = np.ones(episodes, dtype=bool)                                 # still in its first episode
+    for _ in range(env.num_frames + 1):
+        mean, log_std, _ = policy(ppo.to_device(obs, device))
+        if sample:
+            mean = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=device)
+        obs, reward, _, _, info = env.step(mean.clamp(-1, 1).cpu())
+        episode_return += reward.numpy() * running
+        if "episode" in info:
+            ids = np.asarray(info["episode"]["env_ids"])
+            first = running[ids]                                            # later episodes do not count
+            for k in keys:
+                metrics[k][ids[first]] = np.asarray(info["episode"][k], dtype=np.float64)[first]
+            running[ids] = False
+        if not running.any():
+            break
+    done = ~running
+    return {**{k: float(v[done].mean()) for k, v in metrics.items()}, "return": float(episode_return[done].mean())}
+
+
+def evaluation_rows(policy, args):
+    """The policy with mean and with sampled actions beside the zero-action replay without and with
+    the same action noise (the fair floor for sampled actions: noise alone can steady a grasp), from
+    perturbed frame 0 and from random start frames: a list of dicts (actions, policy, start, metrics)."""
+    policy = policy.to(torch.device(args.device)).eval()
+    replay = ReplayPolicy(policy.log_std).to(torch.device(args.device))
+    rows = []
+    for actions, who, sample in EVALUATION_ROWS:
+        for start, random_start in EVALUATION_STARTS:
+            m = evaluate(policy if who == "policy" else replay, args, args.eval_episodes, random_start, sample=sample)
+            rows.append({"actions": actions, "policy": who, "start": start, **m})
+    return rows
+
+
+def evaluation_markdown(rows, label):
+    """evaluation_rows() as a Markdown table."""
+    names = {("mean", "policy"): f"{label}, mean", ("mean", "replay"): "zero-action replay",
+             ("sampled", "policy"): f"{label}, sampled", ("sampled", "replay"): "replay + the same noise"}
+    starts = {"frame0": "frame 0 (perturbed)", "random": "random"}
+    lines = ["| actions | start | SR | E_t (cm) | E_r (deg) | E_j (cm) | E_ft (cm) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {names[r['actions'], r['policy']]} | {starts[r['start']]} | {r['success']:.2f} | "
+                     f"{r['E_t']:.2f} | {r['E_r']:.1f} | {r['E_j']:.2f} | {r['E_ft']:.2f} |")
+    return "\n".join(lines)
+
+
+def evaluation_table(policy, args, label, prov, run_dir=None):
+    """Evaluate; the Markdown table with its provenance line under it. With run_dir also
+    evaluation.json and evaluation.md there."""
+    rows = evaluation_rows(policy, args)
+    table = evaluation_markdown(rows, label) + "\n\n" + ppo.provenance_line(prov)
+    if run_dir:
+        meta = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "seed", "eval_episodes")}
+        ppo.write_atomic(os.path.join(run_dir, "evaluation.json"),
+                         json.dumps({**meta, "rows": rows, "provenance": prov}, indent=1))
+        ppo.write_atomic(os.path.join(run_dir, "evaluation.md"), table + "\n")
+    return table
+
+
+def write_curve(run_dir, args):
+    """RUN_DIR/curve.csv: SR and E_t from perturbed frame 0 (mean actions, args.curve_episodes
+    episodes) of the weights at each quarter of the budget that the run saved (ppo.snapshot_name)."""
+    rows = []
+    for k in range(1, ppo.CURVE_POINTS + 1):
+        path = os.path.join(run_dir, ppo.snapshot_name(k))
+        if not os.path.isfile(path):
+            continue
+        policy, saved, _ = load_for_eval(path, args)
+        m = evaluate(policy, saved, args.curve_episodes, random_start=False)
+        env_steps = ppo.load_checkpoint(path)["state"]["env_steps"]
+        rows.append([env_steps, k / ppo.CURVE_POINTS, m["success"], m["E_t"], args.curve_episodes])
+        print(f"curve check {k}/{ppo.CURVE_POINTS} at {env_steps} env steps: SR from perturbed frame 0 "
+              f"(mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
+    text = io.StringIO()
+    csv.writer(text).writerows([CURVE_COLUMNS] + rows)
+    ppo.write_atomic(os.path.join(run_dir, "curve.csv"), text.getvalue())
+
+
+def evaluate_run(run_dir):
+    """What ppo.py runs after training: the evaluation table (printed, and evaluation.json/.md in
+    RUN_DIR) and the learning curve, in the run's own settings, threads and provenance."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    ckpt = ppo.load_checkpoint(path)
+    args = ppo.Args(**ckpt["args"])
+    torch.set_num_threads(args.threads)
+    policy, saved, _ = load_for_eval(path, args)
+    print(evaluation_table(policy, saved, saved.policy, ckpt["provenance"], run_dir), flush=True)
+    if args.curve_episodes:
+        write_curve(run_dir, args)
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        if argv and not argv[0].startswith("-"):
+            evaluate_run(argv[0])
+            return 0
+        args, explicit = ppo.parse_args(argv)
+        if not args.eval:
+            raise ppo.UsageError("usage: python -m tools.evaluate RUN_DIR | --eval CHECKPOINT [ppo.py flags]")
+        ppo.validate(args)
+        torch.set_num_threads(args.threads)
+        policy, saved, _ = load_for_eval(args.eval, args, explicit)
+        why = ppo.resolve_precision(args.precision, args.device)[1] if "precision" in explicit else "the checkpoint's"
+        print(evaluation_table(policy, saved, saved.policy, ppo.provenance(saved, why)))
+    except ppo.UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
