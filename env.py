@@ -63,6 +63,8 @@ FAIL_PROXIMAL = 0.07  # level-1 links
 FAIL_OTHER = 0.08  # palm and level-2 links
 FAIL_NO_CONTACT_STEPS = 3  # a hand whose reference touches its part feels no force on it this long
 FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part counts as touching
+EPISODE_METRICS = ("E_t", "E_r", "E_j", "E_ft")  # an episode's mean errors (cm, deg): parts, part rotations, links, tips
+EPISODE_SUMS = EPISODE_METRICS + ("frames",)  # the columns of Env._sums: their running sums and the frame count
 TOOL_JOINT_SLOTS = 1  # joint features per part token: tools with up to this many joints share a policy
 TOKEN_LAYOUTS = ("release", "current")  # where contact enters the tokens (the first: the default): see link_layout
 MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
@@ -227,6 +229,18 @@ class Env:
     def __init__(self, task="spread_bread", hand="artimano", num_envs=64, seed=0, device="cpu",
                  random_start=True, nthread=None, reward_config=None, reference="demonstration",
                  start_perturbation=False, frame0_share=0.0, tokens=TOKEN_LAYOUTS[0]):
+        """task: a tasks/ name, a tasks.Task, or a reference .npz file (a demonstration, taken as it is)
+        hand: the hands/ name of both hands (HANDS)
+        num_envs: how many copies of the scene step together (B)
+        seed: seeds the random start frames, the frame-0 share's draws and the start perturbations
+        device: torch device of the returned tensors
+        random_start: episodes start at random reference frames (else at frame 0)
+        nthread: MuJoCo's native stepping threads (default: min(2, CPU count))
+        reward_config: the scales of the reward terms (default RewardConfig())
+        reference: which reference of a named task (tasks.RECIPES): the demonstration, or the clean one
+        start_perturbation: episodes starting at frame 0 start perturbed (tasks.perturbed_start)
+        frame0_share: this share of random-start resets starts at frame 0 instead
+        tokens: where contact enters the tokens (TOKEN_LAYOUTS, see link_layout)"""
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
         if not 0.0 <= frame0_share <= 1.0:
@@ -241,9 +255,7 @@ class Env:
             self.task = tasks.get(task) if isinstance(task, str) else task
             self.ref, self.reference = tasks.load_reference(self.task, hand, reference), reference
         self.hand, self.num_envs, self.device, self.tokens = hand, num_envs, torch.device(device), tokens
-        self.random_start = random_start  # start episodes at random reference frames (else frame 0)
-        self.start_perturbation = start_perturbation  # episodes starting at frame 0 start perturbed
-        self.frame0_share = frame0_share  # this share of random-start resets starts at frame 0 instead
+        self.random_start, self.start_perturbation, self.frame0_share = random_start, start_perturbation, frame0_share
         self.reward_config = reward_config or RewardConfig()
         self.rng = np.random.default_rng(seed)
         self.start_rng = np.random.default_rng((seed, 1))  # its own stream: random starts stay as without it
@@ -264,16 +276,20 @@ class Env:
         if start_perturbation:  # parts on the table move with their hands only along it
             self._near_table = tasks.parts_near_table(self.model, self.task,
                                                       tasks.scene_qpos(self.model, self.hjs, self.task, self.ref, 0))
-        self.frame = np.zeros(num_envs, dtype=np.int64)  # reference frame each env is at
-        self.steps = np.zeros(num_envs, dtype=np.int64)  # control steps since its reset
+        self._init_running_state()
+
+    def _init_running_state(self):
+        """Per-env running state, kept by _read_sensors, step and _reset_ids."""
+        B = self.num_envs
+        self.frame = np.zeros(B, dtype=np.int64)  # reference frame each env is at
+        self.steps = np.zeros(B, dtype=np.int64)  # control steps since its reset
         self.diverged_total = 0
-        # Per-env running state, kept by _read_sensors and step.
-        self._prev_pos = np.zeros((num_envs, len(self.node_body), 3))  # node positions at the previous observation
-        self._prev_pos_valid = np.zeros(num_envs, bool)  # False right after a reset: velocity 0
+        self._prev_pos = np.zeros((B, len(self.node_body), 3))  # node positions at the previous observation
+        self._prev_pos_valid = np.zeros(B, bool)  # False right after a reset: velocity 0
         self._vel = np.zeros_like(self._prev_pos)  # finite-difference node velocities (m/s)
-        self._force = np.zeros((num_envs, len(self.pair_a)))  # contact force per sensor pair (N)
-        self._no_contact = np.zeros((num_envs, 2), np.int64)  # steps each hand has felt no force
-        self._sums = np.zeros((num_envs, 5))  # running E_t, E_r, E_j, E_ft sums and frame count
+        self._force = np.zeros((B, len(self.pair_a)))  # contact force per sensor pair (N)
+        self._no_contact = np.zeros((B, 2), np.int64)  # steps each hand has felt no force
+        self._sums = np.zeros((B, len(EPISODE_SUMS)))  # columns EPISODE_SUMS: running metric sums, frame count
 
     # -- indices, computed once --------------------------------------------------------------
     def _index_nodes_and_joints(self):
@@ -396,8 +412,9 @@ class Env:
         failed = (np.any(list(causes.values()), 0) & (self.steps >= FAIL_GRACE)) | diverged
         truncated = (self.frame >= self.num_frames - 1) & ~failed
         done = failed | truncated
-        self._sums += np.stack([e["part"].mean(1) * 100, np.rad2deg(e["part_rot"]).mean(1) * 1.0,
-                                e["link"].mean(1) * 100, e["tip"].mean(1) * 100, np.ones(self.num_envs)], 1)
+        frame_sums = {"E_t": e["part"].mean(1) * 100, "E_r": np.rad2deg(e["part_rot"]).mean(1),
+                      "E_j": e["link"].mean(1) * 100, "E_ft": e["tip"].mean(1) * 100, "frames": np.ones(self.num_envs)}
+        self._sums += np.stack([frame_sums[c] for c in EPISODE_SUMS], 1)  # (B, len(EPISODE_SUMS)), in its order
         term_values = self._tensor(np.stack(list(terms.values())))  # one conversion for all terms
         info = {"reward_terms": dict(zip(terms, term_values)), "failure_causes": causes,
                 "diverged": int(diverged.sum())}
@@ -626,8 +643,8 @@ class Env:
         }
 
     def _finish(self, ids, success):
-        sums = np.nan_to_num(self._sums[ids], nan=1e3)
-        n = np.maximum(sums[:, 4], 1)
-        return {"E_t": sums[:, 0] / n, "E_r": sums[:, 1] / n, "E_j": sums[:, 2] / n, "E_ft": sums[:, 3] / n,
+        """The episode metrics of the envs `ids` that just finished: EPISODE_METRICS averaged over their frames."""
+        sums = dict(zip(EPISODE_SUMS, np.nan_to_num(self._sums[ids], nan=1e3).T))  # {column: (n,)}
+        return {**{m: sums[m] / np.maximum(sums["frames"], 1) for m in EPISODE_METRICS},
                 "success": success.astype(float), "length": self.steps[ids].copy(), "env_ids": ids.copy()}
 

@@ -3,15 +3,15 @@ baselines. One file, torch only, so that it can be copied into another project o
 
 The policy sees one token per rigid body (each hand link, a state token per hand, the tool, the
 object), embeds each token with an MLP shared by its token type, prepends a learned [POL] token
-and runs a pre-LN transformer whose attention gets a head-specific composite bias B[h]:
+and runs a pre-LN transformer whose attention gets a head-specific composite bias B[h], Eq. (7):
 
-    attention[l, h] = softmax(Q K^T / sqrt(d_h) + B[h]) V
+    attention[l, h] = softmax(Q K^T / sqrt(d_h) + B[h]) V                     Eq. (6), the paper's numbering
 
-    B[h](u, v) = lambda_sp   * b_sp[h, min(d(u, v), D_max)]                       spatial
-               + lambda_edge * b_edge[h, tau(u, v)]                               edge
-               + lambda_geo  * 1[d(u, v) > d0] * w_geo[h] * kappa(u, v)           geometric
-               + lambda_anat[h] * alpha_ser * S(u, v)      for the serial heads   anatomical
-               + lambda_anat[h] * alpha_syn * Y(u, v)      for the synergy heads  (global heads: 0)
+    B[h](u, v) = lambda_sp   * b_sp[h, min(d(u, v), D_max)]                    spatial     Eq. (8)
+               + lambda_edge * b_edge[h, tau(u, v)]                            edge        Eq. (9), (10)
+               + lambda_geo  * 1[d(u, v) > d0] * w_geo[h] * kappa(u, v)        geometric   Eq. (11), (12)
+               + lambda_anat[h] * alpha_ser * S(u, v)   for the serial heads   anatomical  Eq. (13)
+               + lambda_anat[h] * alpha_syn * Y(u, v)   for the synergy heads  (global heads: 0)
 
     d(u, v)     hop distance on the kinematic graph (bones: parent-child links, tool and object
                 linked to both palms and to each other)
@@ -82,13 +82,13 @@ PRESETS = {
     # the paper's size: 4 x d64 layers, FFN 512, SiLU tokenizers 256-128, action head 1024-512;
     # the paper gives no value-head size: 512-256 keeps the total at the paper's ~51% of ManipTrans
     'paper': PhysGraphConfig(),
-    # chosen by measurement on 2 CPU cores (ArtiMANO graph, 37 tokens, batch 1024, forward +
-    # backward): ~2000 samples/s vs ~330 for 'paper'; d48 is 1.3x slower, 3 layers 1.4x slower
+    # the fastest 8-head size measured on 2 CPU cores (python bench.py policy; docs/speed.md)
     'cpu': PhysGraphConfig(d_model=32, n_layers=2, d_ffn=128, tokenizer_hidden=(64,),
                            action_hidden=(256, 128), value_hidden=(256, 128)),
 }
 
 TABLE_INIT_STD = 0.02       # learned bias tables, [POL] bias and embeddings (Graphormer / nanoGPT)
+ACTION_OUT_GAIN = 0.01      # orthogonal gain of the action-mean output: near-zero actions at start
 NORM_CLIP = 5.0             # normalised observations are clamped to +-NORM_CLIP
 NORM_EPS = 1e-8             # variance floor of the running normaliser
 HOP_UNREACHABLE = 1 << 30   # hop distance of disconnected nodes: above any path, d_max and d0
@@ -186,12 +186,12 @@ class PhysicalGraph(nn.Module):
         same_level_other_finger = ((level[:, None] == level[None, :]) & (level[:, None] >= 1)
                                    & (side[:, None] == side[None, :]) & (side[:, None] >= 0)
                                    & (finger[:, None] != finger[None, :]))
-        self.register_buffer('hop_distance', hop.clamp(max=d_max), persistent=False)  # (N, N) 0..d_max
-        self.register_buffer('edge_type', edge_type, persistent=False)                # (N, N) 0, 1 or 3
-        self.register_buffer('serial_mask', (hop <= 1).float(), persistent=False)     # (N, N)
+        self.register_buffer('hop_distance', hop.clamp(max=d_max), persistent=False)  # (N, N) 0..d_max, Eq. (8)
+        self.register_buffer('edge_type', edge_type, persistent=False)                # (N, N) 0, 1 or 3, Eq. (9)
+        self.register_buffer('serial_mask', (hop <= 1).float(), persistent=False)     # (N, N) S, Eq. (13)
         self.register_buffer('synergy_mask', (same_level_other_finger | self_pair).float(),
-                             persistent=False)                                         # (N, N)
-        self.register_buffer('geometric_gate', (hop > d0).float(), persistent=False)  # (N, N), unclipped hop
+                             persistent=False)                                         # (N, N) Y, Eq. (13)
+        self.register_buffer('geometric_gate', (hop > d0).float(), persistent=False)  # (N, N), unclipped hop, Eq. (12)
         self.register_buffer('pol_mask', 1 - self.extend(torch.ones(N, N)), persistent=False)   # (N+1, N+1)
         # token index 0 is [POL] -> virtual node N; token t + 1 -> token_node[t]
         token_to_node = torch.cat([torch.tensor([N]), token_node])                    # (T',)
@@ -225,7 +225,7 @@ class PhysicalGraph(nn.Module):
 # -----------------------------------------------------------------------------
 # the composite bias (its own module, as in Graphormer; attention only adds it)
 class CompositeBias(nn.Module):
-    """The paper's composite attention bias (section IV), the formula at the top of the file."""
+    """The paper's composite attention bias, Eq. (7) (section IV), the formula at the top of the file."""
 
     def __init__(self, graph: PhysicalGraph, cfg: PhysGraphConfig):
         super().__init__()
@@ -252,36 +252,37 @@ class CompositeBias(nn.Module):
         self.alpha_synergy = nn.Parameter(torch.tensor(cfg.synergy_prior))
 
     def forward(self, contact, pos):
-        """contact (B, N, N) bool, pos (B, N, 3) metres -> bias (B, H, T', T')."""
+        """Eq. (7), the sum of the terms: contact (B, N, N) bool, pos (B, N, 3) metres -> bias (B, H, T', T')."""
         t = self.terms(contact, pos)
         return t['spatial'] + t['edge'] + t['geometric'] + t['anatomical'] + t['pol']
 
     def terms(self, contact=None, pos=None):
-        """The bias term by term, {name: (B, H, T', T')}: the four terms on node pairs, lifted to
-        token pairs (0 on [POL]'s row and column), and [POL]'s scalar on that row and column.
-        Without contact and pos: the terms that do not depend on them (the edge term by the static
-        tau, no geometric term), each (H, T', T')."""
+        """The bias term by term, {name: (B, H, T', T')}: the four terms on node pairs lifted to token
+        pairs (0 on [POL]'s row and column), and [POL]'s scalar there. Without contact: the edge term
+        by the static tau (bones, self); without pos: no geometric term; without either: each (H, T', T')."""
         g, H, zeros = self.graph, self.n_heads, self.lambda_anatomical.new_zeros
-        tau = g.edge_type                                                   # (N, N) bones and self
-        if contact is not None:
-            B, N = pos.shape[:2]
-            assert N == g.num_nodes and contact.shape == (B, N, N), 'contact/pos do not match the graph'
-            tau = tau.masked_fill(contact & (tau != EDGE_SELF), EDGE_CONTACT)   # (B, N, N)
+        batch = pos if pos is not None else contact                         # (B, N, ..) or None
+        B, N = (None, g.num_nodes) if batch is None else batch.shape[:2]
+        assert N == g.num_nodes and (contact is None or contact.shape == (B, N, N)), 'contact/pos do not match the graph'
+        tau = g.edge_type                                                   # Eq. (9): (N, N) bones and self
+        if contact is not None:                                             # Eq. (9) with contact: (B, N, N)
+            tau = tau.masked_fill(contact & (tau != EDGE_SELF), EDGE_CONTACT)
         serial = torch.cat([self.lambda_anatomical[:self.n_serial] * self.alpha_serial, zeros(H - self.n_serial)])
         synergy = torch.cat([zeros(self.n_serial), self.lambda_anatomical[self.n_serial:] * self.alpha_synergy,
                              zeros(H - self.n_serial - self.n_synergy)])   # (H,) each, 0 on the global heads
-        on_nodes = {'spatial': self.lambda_spatial * self.spatial_table[:, g.hop_distance],   # (H, N, N)
-                    'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3)}    # (H, N, N); with contact (B, H, N, N)
-        if pos is not None:
+        on_nodes = {'spatial': self.lambda_spatial * self.spatial_table[:, g.hop_distance],   # Eq. (8): (H, N, N)
+                    'edge': self.lambda_edge * self.edge_table[:, tau].movedim(0, -3)}    # Eq. (10): ([B,] H, N, N)
+        if pos is not None:                                                 # Eq. (12): (B, H, N, N)
             gated_kernel = g.geometric_gate * self.rbf(pos)                 # (B, N, N)
             on_nodes['geometric'] = self.lambda_geometric * self.geometric_weight[:, None, None] * gated_kernel[:, None]
-        on_nodes['anatomical'] = serial[:, None, None] * g.serial_mask + synergy[:, None, None] * g.synergy_mask
+        on_nodes['anatomical'] = (serial[:, None, None] * g.serial_mask                # Eq. (13): (H, N, N)
+                                  + synergy[:, None, None] * g.synergy_mask)
         out = {name: g.lift(g.extend(term)) for name, term in on_nodes.items()}
         out['pol'] = g.lift(self.pol_bias[:, None, None] * g.pol_mask)      # (H, T', T')
-        return out if pos is None else {k: v.expand(B, H, -1, -1) for k, v in out.items()}
+        return out if batch is None else {k: v.expand(B, H, -1, -1) for k, v in out.items()}
 
     def rbf(self, pos):
-        """kappa: positions (B, P, 3) of P points (nodes or tokens) -> (B, P, P) exp(-|p_u - p_v|^2 / (2 sigma^2))."""
+        """Eq. (11), kappa: positions (B, P, 3) of P points (nodes or tokens) -> (B, P, P) exp(-|p_u - p_v|^2 / (2 sigma^2))."""
         pos = pos.to(self.log_sigma.dtype)
         # exact pairwise distances (not the |a|^2 + |b|^2 - 2ab shortcut)
         sq_dist = torch.cdist(pos, pos, compute_mode='donot_use_mm_for_euclid_dist').square()
@@ -323,7 +324,7 @@ def mlp(sizes, activation, out_gain=1.0):
 
 
 class Tokenizer(nn.Module):
-    """Eq. 3: h_i = LN(f_type(i)(x_i) + e_i), one SiLU MLP per token type (shared by all tokens
+    """Eq. (3): h_i = LN(f_type(i)(x_i) + e_i), one SiLU MLP per token type (shared by all tokens
     of that type, reading only that type's features) and a learned per-token embedding e_i."""
 
     def __init__(self, graph: PhysicalGraph, cfg: PhysGraphConfig):
@@ -358,10 +359,10 @@ class SelfAttention(nn.Module):
         """x (B, T', d), bias (B, H, T', T') or None -> (B, T', d), attention (B, H, T', T');
         fused: by the fused kernel (one matmul for q, k, v), bias BiasParts or None, attention None."""
         B, Tp, d = x.shape
-        if fused:
+        if fused:                                                           # the fused kernel (last section)
             q, k, v = self.qkv(x).view(B, Tp, 3, self.n_heads, -1).permute(2, 0, 3, 1, 4)   # each (B, H, T', d_h)
             y, attention = BiasedAttention.apply(q, k, v, *(bias or (None, None, None))), None
-        else:
+        else:                                                               # the plain formula
             y, attention = plain_attention(*self.heads(x, Tp), bias)
         return self.proj(y.to(x.dtype).transpose(1, 2).reshape(B, Tp, d)), attention
 
@@ -402,9 +403,6 @@ class Block(nn.Module):
 
 # -----------------------------------------------------------------------------
 # policies
-ACTION_OUT_GAIN = 0.01      # orthogonal gain of the action-mean output: near-zero actions at start
-
-
 class PhysGraphPolicy(nn.Module):
     """Graph-transformer actor-critic. forward(obs) -> mean (B, A), log_std (A,), value (B,).
     obs: 'tokens' (B, T, F); with cfg.use_bias also 'contact' (B, N, N) bool and 'pos' (B, N, 3)."""
@@ -426,9 +424,8 @@ class PhysGraphPolicy(nn.Module):
         self._init_transformer()
 
     def _init_transformer(self):
-        # tokenizers and heads are orthogonal (mlp); the transformer is normal(block_init_std)
-        # (nanoGPT's layout at a larger std than its 0.02, so that a change of attention moves the
-        # tokens from the start), its residual projections scaled down by depth
+        # tokenizers and heads: orthogonal (mlp); the transformer: normal(block_init_std), nanoGPT's layout at a
+        # larger std than its 0.02 so that attention moves the tokens from the start, residuals scaled by depth
         for m in self.blocks.modules():
             if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, std=self.cfg.block_init_std)
@@ -450,24 +447,30 @@ class PhysGraphPolicy(nn.Module):
         index = self.graph.feature_index
         features = self.token_norm(obs['tokens'].flatten(1)[:, index], index)   # (B, n_features)
         fused = self.cfg.fused_attention and not return_attention          # the maps need the plain formula
-        bias = None
-        if self.bias is not None:
+        bias = None                                                         # the no-bias baseline
+        if self.bias is not None:                                           # Eq. (7), once for all layers
             assert 'contact' in obs and 'pos' in obs, "the full PhysGraph needs obs['contact'] and obs['pos']"
             contact, pos = obs['contact'], obs['pos']
             if not self.cfg.contact_edges:                                  # ablation: no contact edges
                 contact = torch.zeros_like(contact)
             bias = BiasParts.of(self.bias, contact, pos) if fused else self.bias(contact, pos)   # (B, H, T', T')
-        attentions = []
         # the tokenizer's and transformer's matmuls in bf16 where asked (the CPU's AMX units);
         # normaliser, bias, softmax, final LayerNorm and heads stay fp32
         with torch.autocast('cpu', torch.bfloat16, enabled=self.cfg.bf16 and features.device.type == 'cpu'):
             h = torch.cat([self.pol_token.expand(B, -1, -1), self.tokenizer(features)], 1)   # (B, T', d)
-            for block in (self.blocks if return_attention else self.blocks[:-1]):
-                h, attention = block(h, bias, fused)
-                attentions.append(attention)
-            if not return_attention:   # the heads read the final [POL] alone: the last layer computes its row
-                pol_row = None if bias is None else bias.static[:, :1] if fused else bias[:, :, :1]
-                h = self.blocks[-1].pol_query(h, pol_row)                   # (B, 1, d)
+            if return_attention:                    # the plain formula, every layer whole, with its map
+                attentions = []
+                for block in self.blocks:
+                    h, attention = block(h, bias)
+                    attentions.append(attention)
+            elif fused:                             # the fused kernel; [POL]'s row: static (channels are 0 there)
+                for block in self.blocks[:-1]:
+                    h = block(h, bias, fused=True)[0]
+                h = self.blocks[-1].pol_query(h, None if bias is None else bias.static[:, :1])   # (B, 1, d)
+            else:                                   # the plain formula
+                for block in self.blocks[:-1]:
+                    h = block(h, bias)[0]
+                h = self.blocks[-1].pol_query(h, None if bias is None else bias[:, :, :1])       # (B, 1, d)
         pol = self.ln_final(h[:, 0].float())                                # (B, d)
         out = self.action_mean(pol), self.log_std, self.value(pol).squeeze(-1)
         return (*out, {'attention': attentions, 'bias': bias}) if return_attention else out
@@ -498,16 +501,16 @@ class MLPPolicy(nn.Module):
 
 
 # =============================================================================
-# fused attention: plain_attention a batch chunk at a time, with a hand-written backward
-# (cfg.fused_attention, for training; the tests hold the two equal)
+# the fused attention kernel (cfg.fused_attention, training): plain_attention a batch chunk at a
+# time, with a hand-written backward (the tests hold the two equal)
 ATTENTION_CHUNK = 1 << 18   # logits per chunk (c * H * T'^2 floats): a chunk's ops stay in cache
 
 
 class BiasParts(NamedTuple):
-    """CompositeBias regrouped for the fused kernel: bias[b, h] = static[h] + sum_c coef[h, c] *
-    channels[b, c]. A contact turns a pair's edge term lambda_edge * b_edge[h, tau] (tau 0 or 1,
-    in static) into lambda_edge * b_edge[h, 2], so it adds lambda_edge * (b_edge[h, 2] - b_edge[h,
-    tau]); the geometric term is lambda_geo * w_geo[h] times one gated kernel map per sample."""
+    """CompositeBias, Eq. (7), regrouped for the fused kernel: bias[b, h] = static[h] + sum_c coef[h, c] *
+    channels[b, c]. A contact turns a pair's edge term lambda_edge * b_edge[h, tau] (Eq. (10), tau 0 or 1,
+    in static) into lambda_edge * b_edge[h, 2], so it adds lambda_edge * (b_edge[h, 2] - b_edge[h, tau]);
+    the geometric term, Eq. (12), is lambda_geo * w_geo[h] times one gated kernel map per sample."""
     static: torch.Tensor        # (H, T', T') spatial, static edge, anatomical and [POL] terms
     coef: torch.Tensor          # (H, 3) per-head weights of the per-sample channels
     channels: torch.Tensor      # (B, 3, T', T') contact on unconnected pairs, on bones, gated kernel
@@ -532,12 +535,11 @@ class BiasParts(NamedTuple):
 
 
 class BiasedAttention(torch.autograd.Function):
-    """y = softmax(q k^T / sqrt(d_h) + B) v per head: plain_attention's formula, with the bias
-    given as BiasParts. Fused: the batch is cut into chunks whose logits fit in cache, the
-    bias B = static + coef @ channels is mixed per chunk and its gradient reduced per chunk to
-    d static (sum over b of dL/dB), d coef (dL/dB against channels) and d channels (coef^T dL/dB),
-    so the (B, H, T', T') bias and its gradient are never stored; only the softmax p is kept.
-    q, k, v (B, H, T', d_h) -> y (B, H, T', d_h); in fp32 under autocast."""
+    """y = softmax(q k^T / sqrt(d_h) + B) v per head: plain_attention's formula, with the bias given as
+    BiasParts. Fused: the batch is cut into chunks whose logits fit in cache, the bias B = static + coef @
+    channels is mixed per chunk and its gradient reduced per chunk to d static (sum over b of dL/dB), d coef
+    (dL/dB against channels) and d channels (coef^T dL/dB), so the (B, H, T', T') bias and its gradient are
+    never stored; only the softmax p is kept. q, k, v (B, H, T', d_h) -> y (B, H, T', d_h); fp32 under autocast."""
 
     @staticmethod
     @torch.amp.custom_fwd(device_type='cpu', cast_inputs=torch.float32)   # under autocast: fp32 inside
