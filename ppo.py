@@ -11,9 +11,8 @@
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
 
 One loop, top to bottom: collect_rollout -> rollout_advantages (GAE) -> ppo_update -> log and
-checkpoint; the PPO maths are small pure functions beside it. After training, the evaluation
-(tools/evaluate.py) and the report (tools/report.py) run in processes of their own. Why each stage
-works as it does: docs/training.md.
+checkpoint, the PPO maths small pure functions beside it; then the evaluation (tools/evaluate.py)
+and the report (tools/report.py) in processes of their own. Why each stage is so: docs/training.md.
 """
 import argparse
 import csv
@@ -42,8 +41,7 @@ CURVE_POINTS = 4                        # learning-curve checks at 1/4, 2/4, 3/4
 
 
 def flag(default, help, choices=None, low=None, high=None):
-    """A field of Args: its default, one line of help, its valid choices or, for a number, its
-    range [low, high] (high None: unbounded)."""
+    """A field of Args: default, one line of help, valid choices or a range [low, high] (None: open)."""
     return field(default=default, metadata={"help": help, "choices": choices, "range": (low, high)})
 
 
@@ -100,8 +98,7 @@ class UsageError(Exception):
     """Bad input from the command line: printed as one line, exit code 2."""
 
 
-# ---------------------------------------------------------------------------------------------
-# Policies
+# ---- Policies -------------------------------------------------------------------------------------
 
 PRIORS = ("serial_prior", "synergy_prior", "contact_prior", "geometric_prior")   # scaled by --prior-scale
 
@@ -130,8 +127,7 @@ def policy_options(args):
 
 
 def make_learner(args, env):
-    """The policy of args, its value normaliser and its optimiser (the bias parameters in a group of
-    their own, at bias_lr_scale times the learning rate), on args.device."""
+    """The policy, its value normaliser and Adam (the bias parameters at bias_lr_scale x the lr)."""
     policy = make_policy(args.policy, env, **policy_options(args)).to(torch.device(args.device))
     bias = list(policy.bias.parameters()) if getattr(policy, "bias", None) is not None else []
     others = [p for p in policy.parameters() if all(p is not b for b in bias)]
@@ -153,8 +149,7 @@ class ValueNorm(physgraph.RunningNorm):
         return (x * self.var.sqrt().clamp_min(1e-4) + self.mean).float()
 
 
-# ---------------------------------------------------------------------------------------------
-# PPO maths: small pure functions (tested on hand-computed examples)
+# ---- PPO maths: small pure functions (tested on hand-computed examples) ---------------------------
 
 def gaussian_log_prob(mean, log_std, action):
     """log N(action; mean, exp(log_std)^2), summed over action dimensions: (..., A) -> (...)."""
@@ -237,8 +232,7 @@ def explained_variance(prediction, target):
     return float("nan") if var == 0 else float(1 - (target - prediction).var() / var)
 
 
-# ---------------------------------------------------------------------------------------------
-# Training: rollout -> advantages -> update -> log
+# ---- Training: rollout -> advantages -> update -> log ---------------------------------------------
 
 class Rollout:
     """Preallocated storage of one rollout, S steps x B envs: obs {key: (S, B, ...)}, action (S, B, A),
@@ -262,8 +256,8 @@ def to_device(obs, device):
 
 @torch.no_grad()
 def collect_rollout(env, policy, value_norm, obs, rollout, gamma, episodes):
-    """S steps of every env with sampled actions into `rollout`; finished episodes' lengths and
-    successes appended to `episodes`. Returns the observation after the last step."""
+    """S steps of every env with sampled actions into `rollout`, finished episodes into `episodes`;
+    returns the observation after the last step."""
     device = rollout.action.device
     finals = []   # (step, truncated (B,), final observations of those envs)
     for s in range(rollout.action.shape[0]):
@@ -313,7 +307,7 @@ def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args
     what the value clip is around: docs/training.md."""
     obs, n, A = rollout.flat(), advantages.numel(), rollout.action.shape[-1]
     b_action, b_logp, b_adv = rollout.action.flatten(0, 1), rollout.logp.flatten(), advantages.flatten()
-    explained = explained_variance(value_norm.denormalize(rollout.value), returns)   # the critic before this update
+    explained = explained_variance(value_norm.denormalize(rollout.value), returns)   # before this update
     value_norm.update(returns, all_sum_)
     b_target, b_value = value_norm.normalize(returns.flatten()), rollout.value.flatten()
     ceiling = lr_ceiling(args.lr_max, budget_used(state, args))
@@ -340,7 +334,7 @@ def ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args
             epoch_kls.append(out["approx_kl"].item())
             for key in ("policy_loss", "value_loss", "clipfrac"):
                 log[key].append(out[key].item())
-        kl = all_reduce_float(np.mean(epoch_kls)) / world_size()                       # the same on every rank: one learning rate
+        kl = all_reduce_float(np.mean(epoch_kls)) / world_size()   # the same on every rank: one lr
         log["kl_per_epoch"].append(kl)
         # per action dimension: a threshold on the summed KL would shrink with the action count
         set_lr(optimizer, state, kl_adapted_lr(state["lr"], kl / A, args.kl_target, ceiling))
@@ -380,20 +374,19 @@ def write_log(csv_path, state, log, rollout, episodes, seconds, left_s=float("na
 
 
 def fresh_state(args):
-    """What a run carries across resumes besides weights: counters, budget used, the KL rule's lr,
-    and curve_points: the budget quarters whose snapshot is saved."""
+    """Counters, budget used, the KL rule's lr and the budget quarters whose snapshot is saved."""
     return {"iteration": 0, "env_steps": 0, "seconds": 0.0, "lr": args.lr, "episodes": 0, "successes": 0,
             "curve_points": 0}
 
 
 def setup_run(args):
-    """Env, learner, counters and folder of a run, fresh or from its checkpoint (--resume); refuses a
-    folder that holds a checkpoint unless --overwrite. Returns (args, run_dir, env, policy,
-    value_norm, optimizer, state, prov, resumed)."""
+    """A run's env, learner, counters and folder, fresh or from its checkpoint (--resume); a folder that
+    holds a checkpoint only with --overwrite."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if args.device == "cuda" else "gloo")
     precision, precision_why = resolve_precision(args.precision, args.device)
-    rank, device = get_rank(), torch_device(args)
+    rank = get_rank()
+    device = torch.device(f"cuda:{os.environ.get('LOCAL_RANK', '0')}" if args.device == "cuda" else args.device)
     args = dataclasses.replace(args, precision=precision)        # the checkpoint keeps what ran
     torch.manual_seed(args.seed)                       # the same initial weights on every rank
     run_dir = args.resume or args.out or default_run_dir(args)
@@ -426,19 +419,14 @@ def setup_run(args):
               f"parameters, {args.envs} envs x {world_size()} ranks, {env.num_actions} actions, "
               f"{len(env.graph['token_type'])} tokens, budget {budget}, precision {precision} ({precision_why})\n"
               f"  {provenance_line(prov)}", flush=True)
-    return args, run_dir, env, policy, value_norm, optimizer, state, prov, resume is not None
-
-
-def torch_device(args):
-    """The device of this rank's policy: args.device, on CUDA the rank's own GPU."""
-    return torch.device(f"cuda:{os.environ.get('LOCAL_RANK', '0')}" if args.device == "cuda" else args.device)
+    return args, device, run_dir, env, policy, value_norm, optimizer, state, prov, resume is not None
 
 
 def train(args):
-    """Train args.policy on args.task (under torchrun: this rank's share). Ctrl-C writes the
-    checkpoint and stops. Returns {checkpoint, policy, state} (checkpoint None if interrupted)."""
-    args, run_dir, env, policy, value_norm, optimizer, state, prov, resumed = setup_run(args)
-    main_rank, device, path = get_rank() == 0, torch_device(args), lambda name: os.path.join(run_dir, name)
+    """Train args.policy on args.task (under torchrun: this rank's share); Ctrl-C writes the checkpoint.
+    Returns {checkpoint (None if interrupted), policy, state}."""
+    args, device, run_dir, env, policy, value_norm, optimizer, state, prov, resumed = setup_run(args)
+    main_rank, path = get_rank() == 0, lambda name: os.path.join(run_dir, name)
     if main_rank:
         keep_logged(run_dir, state)
     save = (lambda name="checkpoint.pt": save_checkpoint(path(name), policy, value_norm, optimizer, state, args,
@@ -455,7 +443,7 @@ def train(args):
             obs = collect_rollout(env, policy, value_norm, obs, rollout, args.gamma, episodes)
             advantages, returns = rollout_advantages(policy, value_norm, rollout, obs, args)
             log = ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state)
-            seconds = all_reduce_float(time.time() - t_start, dist.ReduceOp.MAX)  # the slowest rank's: every rank sees one budget
+            seconds = all_reduce_float(time.time() - t_start, dist.ReduceOp.MAX)   # the slowest rank's
             state["iteration"] += 1
             state["env_steps"] += rollout.reward.numel() * world_size()
             state["seconds"] += seconds
@@ -488,15 +476,11 @@ def train(args):
 
 
 def keep_logged(run_dir, state):
-    """progress.csv with the rows of the checkpoint's iterations only and no snapshot after its
-    last curve point, so a resumed run logs each once; a fresh run starts without curve.csv."""
-    progress = os.path.join(run_dir, "progress.csv")
-    rows = []
-    if os.path.exists(progress):
-        with open(progress, newline="") as f:
-            rows = [row for row in list(csv.reader(f))[1:] if int(row[0]) <= state["iteration"]]
-    text = io.StringIO()
-    csv.writer(text).writerows([COLUMNS] + rows)
+    """Only the checkpoint's iterations in progress.csv and its snapshots: a resumed run logs each once."""
+    progress, text = os.path.join(run_dir, "progress.csv"), io.StringIO()
+    with open(progress, "a+", newline="") as f:
+        f.seek(0)
+        csv.writer(text).writerows([COLUMNS] + [row for row in list(csv.reader(f))[1:] if int(row[0]) <= state["iteration"]])
     write_atomic(progress, text.getvalue())
     stale = [snapshot_name(k) for k in range(state["curve_points"] + 1, CURVE_POINTS)]
     for name in stale + ([] if state["iteration"] else ["curve.csv"]):
@@ -516,8 +500,10 @@ def write_atomic(path, text):
     os.replace(path + ".tmp", path)
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints
+# ---- Checkpoints ----------------------------------------------------------------------------------
+
+ENV_RNGS = (("rng", "env"), ("start_rng", "env_start"), ("frame0_rng", "env_frame0"))   # (Env attribute, key)
+
 
 def run_meta(args, env):
     return {"task": args.task, "hand": args.hand, "reference": args.reference, "policy": args.policy,
@@ -528,12 +514,10 @@ def run_meta(args, env):
 
 def save_checkpoint(path, policy, value_norm, optimizer, state, args, env, prov):
     """Weights, normalisers, optimiser, counters, settings and RNG states, written atomically."""
-    rng = {"torch": torch.get_rng_state(), "env": env.rng.bit_generator.state,
-           "env_start": env.start_rng.bit_generator.state, "env_frame0": env.frame0_rng.bit_generator.state}
-    payload = {"policy": policy.state_dict(), "value_norm": value_norm.state_dict(), "provenance": prov,
-               "optimizer": optimizer.state_dict(), "state": dict(state), "args": dataclasses.asdict(args),
-               "meta": run_meta(args, env), "rng": rng}
-    torch.save(payload, f"{path}.tmp")
+    rng = {key: getattr(env, name).bit_generator.state for name, key in ENV_RNGS}
+    torch.save({"policy": policy.state_dict(), "value_norm": value_norm.state_dict(), "provenance": prov,
+                "optimizer": optimizer.state_dict(), "state": dict(state), "args": dataclasses.asdict(args),
+                "meta": run_meta(args, env), "rng": {"torch": torch.get_rng_state(), **rng}}, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)  # atomic: a crash never leaves a half-written checkpoint
 
 
@@ -543,7 +527,7 @@ def restore(ckpt, policy, value_norm, optimizer, env):
     value_norm.load_state_dict(ckpt["value_norm"])
     optimizer.load_state_dict(ckpt["optimizer"])
     torch.set_rng_state(ckpt["rng"]["torch"])
-    for name, key in (("rng", "env"), ("start_rng", "env_start"), ("frame0_rng", "env_frame0")):
+    for name, key in ENV_RNGS:
         getattr(env, name).bit_generator.state = ckpt["rng"][key]
 
 
@@ -561,29 +545,20 @@ def load_checkpoint(path):
 
 
 def check_compatible(ckpt, args, env, path, other_task_ok=False):
-    """A checkpoint fits this run: same hand, reference, policy, preset and token layout, and the
-    same node structure (another task only with other_task_ok: zero-shot evaluation)."""
+    """The checkpoint's hand, reference, policy, preset, tokens and node structure are the run's (its task
+    too unless other_task_ok: zero-shot evaluation)."""
     meta, want = ckpt["meta"], run_meta(args, env)
     for key in ("hand", "reference", "policy", "preset", "tokens") + (() if other_task_ok else ("task",)):
         if meta[key] != want[key] and not (key == "preset" and meta["policy"] == "mlp"):
             raise UsageError(f"checkpoint {path} is for {key} '{meta[key]}', not '{want[key]}'")
-    structure = {"hand links": lambda m: m["node_names"][:-2], "node count": lambda m: len(m["node_names"]),
-                 "token sizes": lambda m: m["token_dim"], "action size": lambda m: m["num_actions"],
-                 "flat size": lambda m: m["flat_dim"]}   # what the weights depend on (not the parts' names)
-    for key, of in structure.items():
-        if of(meta) != of(want):
-            raise UsageError(f"checkpoint {path} (task {meta['task']}) has another node structure than task "
-                             f"{want['task']}: {key} differ")
-    if meta["task"] != want["task"]:
-        print(f"zero-shot: a policy trained on {meta['task']}, evaluated on {want['task']}")
-        if (tasks.get(want["task"]).zero_shot_of if want["task"] in tasks.names() else "") != meta["task"]:
-            print(f"note: {want['task']} is not a zero-shot variant of {meta['task']} (see --list-tasks); the node "
-                  f"structure matches, the task may not")
+    structure = lambda m: (m["node_names"][:-2], len(m["node_names"]), m["token_dim"], m["num_actions"], m["flat_dim"])
+    if structure(meta) != structure(want):   # what the weights depend on: hand links, sizes (not the parts' names)
+        raise UsageError(f"checkpoint {path} (task {meta['task']}) has another node structure (hand links, token "
+                         f"or action sizes) than task {want['task']}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Many processes (torchrun): gradients averaged, normaliser statistics pooled, the KL and the
-# budget's clock shared; a single process skips all of it
+# ---- Many processes (torchrun) -------------------------------------------------------------------
+# gradients averaged, normaliser statistics pooled, the KL and the clock shared; one process skips it
 
 def get_rank():
     return dist.get_rank() if dist.is_initialized() else 0
@@ -619,8 +594,7 @@ def average_gradients(module):
             p.grad = g.view_as(p).clone()
 
 
-# ---------------------------------------------------------------------------------------------
-# The command line: flags checked before anything is written
+# ---- The command line: flags checked before anything is written -----------------------------------
 
 class OneLineParser(argparse.ArgumentParser):
     """argparse, with its errors raised as one-line UsageErrors instead of a usage block."""
@@ -684,12 +658,10 @@ def validate(args):
         raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
 
 
-# ---------------------------------------------------------------------------------------------
-# Precision and provenance: what a number depends on besides the flags
+# ---- Precision and provenance: what a number depends on besides the flags -------------------------
 
 def native_bf16(device="cpu"):
-    """Whether this CPU runs bf16 matmuls natively (AVX512-BF16 or AMX); False on CUDA, where the
-    policy runs fp32 (the bf16 path is CPU autocast)."""
+    """Whether this CPU runs bf16 natively (AVX512-BF16, AMX); on CUDA False (bf16 is CPU autocast)."""
     return not device.startswith("cuda") and bool(torch.cpu._is_avx512_bf16_supported()
                                                    or torch.cpu._is_amx_tile_supported())
 
@@ -700,9 +672,8 @@ def resolve_precision(precision, device="cpu"):
         return precision, f"--precision {precision}"
     if device.startswith("cuda"):
         return "fp32", "auto: bf16 here is CPU autocast; on CUDA the policy runs fp32"
-    if native_bf16(device):
-        return "bf16", "auto: this CPU runs bf16 natively (AVX512-BF16 or AMX)"
-    return "fp32", "auto: this CPU has no native bf16 (no AVX512-BF16 or AMX: it would be emulated)"
+    return (("bf16", "auto: this CPU runs bf16 natively (AVX512-BF16 or AMX)") if native_bf16(device) else
+            ("fp32", "auto: this CPU has no native bf16 (no AVX512-BF16 or AMX: it would be emulated)"))
 
 
 def git_commit():
@@ -737,12 +708,10 @@ def provenance_line(prov):
             f"{prov['physics_threads']} physics threads; precision {prov['precision']} ({prov['precision_why']})")
 
 
-# ---------------------------------------------------------------------------------------------
-# Tools run in their own processes, folders, main
+# ---- Tools run in their own processes, folders, main ----------------------------------------------
 
 def run_tool(module, *argv):
-    """python -m MODULE ARGV in a process of its own (ppo.py imports nothing from tools/), with this
-    file's folder on the import path. Returns its exit code."""
+    """python -m MODULE ARGV in a process of its own (ppo.py imports nothing from tools/); its exit code."""
     here = os.path.dirname(os.path.abspath(__file__))
     path = os.pathsep.join([here] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
     sys.stdout.flush()
@@ -750,8 +719,7 @@ def run_tool(module, *argv):
 
 
 def open_env(args, **kwargs):
-    """envlib.Env of args' task, hand, reference recipe and token layout; a bad reference file is a
-    usage error."""
+    """envlib.Env of args' task, hand, reference recipe and token layout (a bad reference file: UsageError)."""
     try:
         return envlib.Env(args.task, args.hand, reference=args.reference, tokens=args.tokens, **kwargs)
     except ValueError as exc:

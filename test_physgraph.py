@@ -33,10 +33,8 @@ import json
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 
 import mujoco
 import numpy as np
@@ -50,6 +48,7 @@ import hands.rotation
 import physgraph as pg
 import ppo
 import tasks
+from tools import evaluate as evaltool
 
 torch.set_num_threads(2)
 
@@ -473,7 +472,7 @@ def test_bf16_stays_close_and_trains_every_parameter():
     assert backward_all(fast, obs) == []
 
 
-def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capsys):
+def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capfd):
     """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision;
     a checkpoint of an older version is refused in one line."""
     for precision in ("bf16", "fp32"):
@@ -481,7 +480,7 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capsys):
         assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
                                 "--out", out]) == 0
         args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
-        policy, saved, env = ppo.load_for_eval(args.eval, args)
+        policy, saved, env = evaltool.load_for_eval(args.eval, args)
         assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
         assert ppo.make_learner(saved, env)[0].cfg.bf16 == (precision == "bf16")   # what training builds
     # a checkpoint of an older version (no provenance, no token layout) is refused in one line
@@ -489,9 +488,9 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capsys):
     ckpt = torch.load(path, weights_only=False)
     del ckpt["provenance"], ckpt["args"]["tokens"]
     torch.save(ckpt, path)
-    capsys.readouterr()
+    capfd.readouterr()
     assert ppo.main(["--eval", path]) == 2
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "older ones are not read" in err
 
 
@@ -521,7 +520,7 @@ def test_precision_auto_follows_the_hardware_and_an_explicit_flag_wins(tmp_path,
             assert prov["torch"] == torch.__version__ and prov["mujoco"] == mujoco.__version__
             assert prov["numpy"] == np.__version__ and prov["cpu"] and prov["commit"]
         assert ckpt["args"]["precision"] == want          # what ran, not 'auto'
-        assert ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())[0].cfg.bf16 == (want == "bf16")
+        assert evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())[0].cfg.bf16 == (want == "bf16")
         if evaluated:
             assert ppo.provenance_line(evaluation["provenance"]) in open(os.path.join(out, "evaluation.md")).read()
 
@@ -610,6 +609,19 @@ def test_bias_terms_sum_to_the_bias(policy):
     assert (terms['pol'][:, :, 1:, 1:] == 0).all() and (terms['spatial'][:, :, 0] == 0).all()
     contact_pair = terms['edge'][0, :, token_of(THUMB3), token_of(TOOL)] - terms['edge'][1, :, token_of(THUMB3), token_of(TOOL)]
     torch.testing.assert_close(contact_pair, b.lambda_edge * (b.edge_table[:, pg.EDGE_CONTACT] - b.edge_table[:, pg.EDGE_NONE]))
+
+
+def test_bias_terms_of_positions_without_contacts(policy):
+    """terms(None, pos): the edge term by the bones alone (as with no contact), the geometric term of pos."""
+    randomise_bias(policy.bias)
+    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
+    terms = policy.bias.terms(None, obs['pos'])
+    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
+    assert all(term.shape == (2, CFG.n_heads, T + 1, T + 1) for term in terms.values())
+    no_contact = policy.bias.terms(torch.zeros_like(obs['contact']), obs['pos'])
+    for name in terms:
+        torch.testing.assert_close(terms[name], no_contact[name], msg=name)
+    torch.testing.assert_close(sum(terms.values()), policy.bias(torch.zeros_like(obs['contact']), obs['pos']))
 
 
 def test_bias_parameters_have_their_own_learning_rate():
@@ -1083,7 +1095,7 @@ def test_bias_diagnostics_remove_contact_where_the_layout_puts_it():
 
 
 @pytest.mark.parametrize("policy", ppo.POLICIES)
-def test_every_policy_trains_on_release_tokens_and_the_layout_is_checked(tmp_path, policy, capsys):
+def test_every_policy_trains_on_release_tokens_and_the_layout_is_checked(tmp_path, policy, capfd):
     """The three policies run on the `release` layout (the MLP on the same features flattened);
     the layout is kept in the checkpoint, --eval reads it, and a checkpoint of one layout is
     refused for the other in one line."""
@@ -1091,15 +1103,15 @@ def test_every_policy_trains_on_release_tokens_and_the_layout_is_checked(tmp_pat
     assert ppo.main(TINY + ["--policy", policy, "--tokens", "release", "--steps", "32", "--no-eval", "--out", out]) == 0
     ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
     assert ckpt["args"]["tokens"] == "release" and ckpt["meta"]["tokens"] == "release"
-    policy_net, saved, env = ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    policy_net, saved, env = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
     assert saved.tokens == "release" and env.tokens == "release"
     mean, log_std, value = policy_net(env.reset())
     assert mean.shape == (1, env.num_actions) and torch.isfinite(mean).all() and torch.isfinite(value).all()
     if policy == "mlp":
         assert env.flat_dim == envlib.Env("spread_bread", num_envs=1, tokens="current").flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
-    capsys.readouterr()
+    capfd.readouterr()
     assert ppo.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
-    assert "is for tokens 'release', not 'current'" in capsys.readouterr().err
+    assert "is for tokens 'release', not 'current'" in capfd.readouterr().err
 
 
 def test_layers_and_prior_scale_reach_the_policy_and_its_checkpoint(tmp_path):
@@ -1122,7 +1134,7 @@ def test_layers_and_prior_scale_reach_the_policy_and_its_checkpoint(tmp_path):
     out = str(tmp_path / "run")
     assert ppo.main(TINY + ["--policy", "physgraph", "--layers", "3", "--prior-scale", "0.1", "--steps", "32",
                             "--no-eval", "--out", out]) == 0
-    reloaded, saved, _ = ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
     assert (saved.layers, saved.prior_scale, len(reloaded.blocks)) == (3, 0.1, 3)
     assert reloaded.cfg.contact_edges and not saved.no_contact_bias
 
@@ -1148,7 +1160,7 @@ def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
     out = str(tmp_path / "run")
     assert ppo.main(TINY + ["--policy", "physgraph", "--no-contact-bias", "--steps", "32", "--no-eval",
                             "--out", out]) == 0
-    reloaded, saved, _ = ppo.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
     assert saved.no_contact_bias and not reloaded.cfg.contact_edges
 
 
@@ -1563,7 +1575,7 @@ def _rows(rollout, rows):
     return part
 
 
-def _updates(comm, rows, envs, S, iterations, out):
+def _updates(rows, envs, S, iterations, out):
     """PhysGraph updates on rows of one synthetic rollout (each rank its share); saves the result."""
     torch.set_num_threads(1)
     env = envlib.Env("spread_bread", "artimano", num_envs=envs, seed=0)
@@ -1573,7 +1585,7 @@ def _updates(comm, rows, envs, S, iterations, out):
     torch.manual_seed(0)
     policy, value_norm, optimizer = ppo.make_learner(args, env)
     state = ppo.fresh_state(args)
-    policy.update_normalizer(rollout.flat(), comm.sum_)
+    policy.update_normalizer(rollout.flat(), ppo.all_sum_)
     with torch.no_grad():  # the rollout as this policy would have collected it
         mean, log_std, value = policy(rollout.flat())
         rollout.action.copy_((mean + log_std.exp() * rollout.action.flatten(0, 1) / 0.05).view_as(rollout.action))
@@ -1582,16 +1594,16 @@ def _updates(comm, rows, envs, S, iterations, out):
     for _ in range(iterations):
         advantages, returns = ppo.compute_gae(rollout.reward, value_norm.denormalize(rollout.value), rollout.done,
                                               torch.zeros(rollout.reward.shape[1]), args.gamma, args.gae_lambda)
-        ppo.ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state, comm)
+        ppo.ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state)
     torch.save({"policy": policy.state_dict(), "value_norm": value_norm.state_dict(), "lr": state["lr"]}, out)
 
 
 def _rank_main(rank, world, port, envs, S, iterations, folder):
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
                       LOCAL_RANK=str(rank))
-    comm = ppo.Comm.from_env("cpu")
+    torch.distributed.init_process_group("gloo")
     share = envs // world
-    _updates(comm, slice(rank * share, (rank + 1) * share), envs, S, iterations, os.path.join(folder, f"rank{rank}.pt"))
+    _updates(slice(rank * share, (rank + 1) * share), envs, S, iterations, os.path.join(folder, f"rank{rank}.pt"))
     torch.distributed.destroy_process_group()
 
 
@@ -1604,7 +1616,7 @@ def test_two_gloo_ranks_update_as_one_process_on_the_pooled_data(tmp_path):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     envs, S = 8, 4
-    _updates(ppo.SINGLE, slice(None), envs, S, 1, str(tmp_path / "single.pt"))
+    _updates(slice(None), envs, S, 1, str(tmp_path / "single.pt"))
     torch.multiprocessing.spawn(_rank_main, args=(2, port, envs, S, 1, str(tmp_path)), nprocs=2)
     single, ranks = torch.load(tmp_path / "single.pt"), [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
     for key in ("policy", "value_norm"):
@@ -1677,7 +1689,7 @@ def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path
     assert saved["state"] == again["state"] == result["state"]
     # the in-memory policy is the one reloaded from the checkpoint (eval uses the reloaded one)
     eval_args, _ = ppo.parse_args(["--eval", result["checkpoint"]])
-    reloaded, _, env = ppo.load_for_eval(eval_args.eval, eval_args)
+    reloaded, _, env = evaltool.load_for_eval(eval_args.eval, eval_args)
     obs = env.reset()
     for a, b in zip(result["policy"].eval()(obs), reloaded(obs)):
         assert torch.equal(a, b)
@@ -1685,27 +1697,26 @@ def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path
 
 def test_resume_continues_the_count_budget_and_csv(tiny_run, tmp_path):
     """A resumed run goes on counting steps and seconds, and logs each iteration once: the rows
-    written after its checkpoint are dropped (they are made again)."""
+    written after its checkpoint (a run killed between checkpoints) are dropped and made again."""
     run = str(tmp_path / "copy")
     shutil.copytree(tiny_run, run)
     first = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
-    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # the log of an older resume (2 again)
-        writer = csv.DictWriter(f, ppo.COLUMNS)                             # and an iteration lost with a kill
-        writer.writerows({**{c: 0 for c in ppo.COLUMNS}, "iteration": i, "env_steps": 32 * i, "seconds": -i}
-                         for i in (2, 3))
+    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # an iteration lost with a kill
+        csv.DictWriter(f, ppo.COLUMNS).writerow({**{c: 0 for c in ppo.COLUMNS}, "iteration": 3, "env_steps": 96,
+                                                 "seconds": -3})
     assert ppo.main(["--resume", run, "--steps", "96", "--no-eval"]) == 0
     state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
     assert state["env_steps"] == 96 and state["iteration"] == 3 and state["seconds"] > first["seconds"]
     with open(os.path.join(run, "progress.csv")) as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96] and float(rows[1]["seconds"]) == -2   # the later 2
+    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96] and float(rows[2]["seconds"]) > 0   # made again
     assert float(rows[-1]["seconds"]) == pytest.approx(state["seconds"])   # minutes counted over the whole run
 
 
 def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
     args, _ = ppo.parse_args(["--eval", os.path.join(tiny_run, "checkpoint.pt")])
-    policy, saved, env = ppo.load_for_eval(args.eval, args)
-    again, _, _ = ppo.load_for_eval(args.eval, args)
+    policy, saved, env = evaltool.load_for_eval(args.eval, args)
+    again, _, _ = evaltool.load_for_eval(args.eval, args)
     obs = env.reset()
     for a, b in zip(policy(obs), again(obs)):
         assert torch.equal(a, b)
@@ -1713,9 +1724,9 @@ def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
     assert torch.equal(policy.flat_norm.mean, ckpt["policy"]["flat_norm.mean"])
 
 
-def test_eval_prints_the_table(tiny_run, capsys):
+def test_eval_prints_the_table(tiny_run, capfd):
     assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
-    out = capsys.readouterr().out
+    out = capfd.readouterr().out
     assert "| actions | start | SR |" in out
     for row in ("| mlp, mean | frame 0 (perturbed) |", "| mlp, mean | random |", "| zero-action replay | frame 0 (perturbed) |",
                 "| zero-action replay | random |", "| mlp, sampled | random |", "| replay + the same noise | random |"):
@@ -1819,8 +1830,10 @@ def test_run_folder_is_named_by_the_run_and_never_written_over(tmp_path, monkeyp
 
 
 def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
-    """curve.csv gets SR from perturbed frame 0 at 1/4, 1/2, 3/4 and all of the budget; the
-    same run without the checks writes the same progress.csv (but its clock) and weights."""
+    """Training saves the weights at 1/4, 1/2, 3/4 of the budget; after training tools/evaluate.py
+    writes curve.csv (SR from perturbed frame 0 of each, and of the final checkpoint); the same run
+    without the checks writes the same progress.csv (but its clock) and weights. A resumed run drops
+    the snapshots its checkpoint does not hold; a folder trained again on purpose gets its own curve."""
     runs = {}
     for episodes in ("0", "2"):
         out = str(tmp_path / f"curve{episodes}")
@@ -1832,26 +1845,58 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
     assert runs["0"][0] == runs["2"][0] and len(runs["0"][0]) == 3
     assert all(torch.equal(runs["0"][1][k], runs["2"][1][k]) for k in runs["0"][1])
     assert not os.path.exists(os.path.join(runs["0"][2], "curve.csv"))
-    with open(os.path.join(runs["2"][2], "curve.csv")) as f:
+    assert not any(f.startswith("snapshot") for f in os.listdir(runs["0"][2]))
+    run = runs["2"][2]
+    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == [f"snapshot_{k}of4.pt" for k in (1, 2, 3)]
+    with open(os.path.join(run, "curve.csv")) as f:
         curve = list(csv.DictReader(f))
     # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
     assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
-    with open(os.path.join(runs["2"][2], "curve.csv"), "a", newline="") as f:   # a check the checkpoint lacks
-        csv.writer(f).writerow([128, 1.25, 0.5, 1.0, 2])
-    assert ppo.main(["--resume", runs["2"][2], "--no-eval"]) == 0                # nothing left: only the logs
-    with open(os.path.join(runs["2"][2], "curve.csv")) as f:
-        assert list(csv.DictReader(f)) == curve
     assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
-    # the same folder trained again on purpose: its curve.csv is the new run's alone
+    ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
+    ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
+    torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
+    assert ppo.main(["--resume", run, "--no-eval"]) == 0            # nothing left to train
+    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == ["snapshot_1of4.pt"]
     assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", "1", "--no-report", "--overwrite",
-                            "--out", runs["2"][2]]) == 0
-    with open(os.path.join(runs["2"][2], "curve.csv")) as f:
+                            "--out", run]) == 0
+    with open(os.path.join(run, "curve.csv")) as f:
         assert [r["episodes"] for r in csv.DictReader(f)] == ["1"] * 4
+
+
+# curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
+# (`ppo.py --envs 4 --horizon 8 --minibatch 16 --epochs 1 --eval-episodes 2 --checkpoint-every 1 --policy nobias
+#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`)
+GOLDEN_CURVE_E_T = [0.4600997429372292, 0.45719545963620223, 0.4583331664311441, 0.4583331664311441]
+GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
+    ("mean", "policy", "frame0", 0.0, 0.4583331664311441, 0.4369594488551676),
+    ("mean", "policy", "random", 1.0, 0.2664214508768475, 0.1491587004096667),
+    ("mean", "replay", "frame0", 0.0, 0.46563769781041586, 0.4380040946144781),
+    ("mean", "replay", "random", 1.0, 0.2712650412488769, 0.1398920080979091),
+    ("sampled", "policy", "frame0", 0.0, 0.5696481715956032, 0.45436445318255475),
+    ("sampled", "policy", "random", 1.0, 0.3107483774293578, 0.164205818511927),
+    ("sampled", "replay", "frame0", 0.5, 0.6872678912258636, 0.45503881319958045),
+    ("sampled", "replay", "random", 1.0, 0.3114340886800884, 0.1559354000857805)]
+
+
+def test_the_evaluation_after_training_prints_what_the_in_loop_checks_printed(tmp_path):
+    """The evaluation moved out of the training loop into its own process (tools/evaluate.py, from
+    snapshot checkpoints): a fixed-seed run's curve.csv and evaluation.json are the numbers that the
+    in-loop checks wrote for the same run."""
+    out = str(tmp_path / "golden")
+    assert ppo.main(["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
+                     "--checkpoint-every", "1", "--policy", "nobias", "--task", "cut_bread", "--steps", "96",
+                     "--curve-episodes", "2", "--no-report", "--threads", "1", "--physics-threads", "1",
+                     "--out", out]) == 0
+    with open(os.path.join(out, "curve.csv")) as f:
+        assert [float(r["E_t"]) for r in csv.DictReader(f)] == GOLDEN_CURVE_E_T
+    rows = json.load(open(os.path.join(out, "evaluation.json")))["rows"]
+    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
 
 
 def test_readme_flag_table_lists_every_flag_with_its_default():
     """The README's command-line table and Args (the one description of each flag) agree."""
-    readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "README.md")).read()
+    readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "training.md")).read()
     rows = {}
     for line in readme.splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -1876,9 +1921,9 @@ def test_each_iteration_line_shows_the_time_left():
 @pytest.mark.parametrize("argv, message", [
     (["--task", "juggle"], "unknown task 'juggle'; valid tasks: brush_whiteboard,"),
     (["--task", "/nonexistent/ref.npz"], "reference file not found: /nonexistent/ref.npz"),
-    (["--hand", "robotiq"], "unknown hand 'robotiq'; valid hands: artimano"),
-    (["--policy", "lstm"], "unknown policy 'lstm'; valid policies: physgraph, nobias, mlp"),
-    (["--precision", "fp16"], "unknown precision 'fp16'; valid precisions: auto, bf16, fp32"),
+    (["--hand", "robotiq"], "argument --hand: invalid choice: 'robotiq' (choose from 'artimano',"),
+    (["--policy", "lstm"], "argument --policy: invalid choice: 'lstm' (choose from 'physgraph', 'nobias', 'mlp')"),
+    (["--precision", "fp16"], "argument --precision: invalid choice: 'fp16' (choose from 'auto', 'bf16', 'fp32')"),
     (["--eval", "/nonexistent/checkpoint.pt"], "checkpoint not found: /nonexistent/checkpoint.pt"),
     (["--envs", "many"], "argument --envs: invalid int value: 'many'"),
     (["--bogus"], "unrecognized arguments: --bogus"),
@@ -1887,46 +1932,62 @@ def test_each_iteration_line_shows_the_time_left():
     (["--lr", "0.01"], "--lr must be at most --lr-max = 0.001; got 0.01"),
     (["--device", "cuda", "--precision", "bf16"], "--precision bf16 is PhysGraph's CPU autocast path"),
 ])
-def test_bad_input_exits_2_with_one_line(argv, message, capsys):
+def test_bad_input_exits_2_with_one_line(argv, message, capfd):
     assert ppo.main(argv) == 2
-    err = capsys.readouterr().err.strip()
+    err = capfd.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
 
 
-@pytest.mark.parametrize("flag", sorted(ppo.flag_ranges()))
+NUMERIC_FLAGS = {f.name: f.metadata["range"] for f in dataclasses.fields(ppo.Args) if f.metadata["range"][0] is not None}
+
+
+@pytest.mark.parametrize("flag", sorted(NUMERIC_FLAGS))
 def test_every_numeric_flag_out_of_range_exits_2_and_writes_nothing(flag, tmp_path, capsys):
-    low, high, _ = ppo.flag_ranges()[flag]
+    low, high = NUMERIC_FLAGS[flag]
     bad = high * 2 + 1 if high is not None and flag != "minutes" else low - 1
     if flag == "log_std_init":
         bad = high + 1
     value = str(int(bad)) if isinstance(getattr(ppo.Args, flag), int) else str(float(bad))
     out = tmp_path / "run"
-    assert ppo.main(["--" + flag.replace("_", "-"), value, "--out", str(out)]) == 2
+    option = "--" + flag.replace("_", "-")
+    assert ppo.main([option, value, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith(f"error: --{flag.replace('_', '-')} must be") and len(err.splitlines()) == 1
+    assert err.startswith(f"error: argument {option}: must be") and len(err.splitlines()) == 1
     assert not out.exists()
-    assert ppo.main(["--" + flag.replace("_", "-"), "nan" if value.count(".") else "1.5", "--out", str(out)]) == 2
+    assert ppo.main([option, "nan" if value.count(".") else "1.5", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
-    expected = f"--{flag.replace('_', '-')} must be" if value.count(".") else "invalid int value: '1.5'"
+    expected = f"argument {option}: must be" if value.count(".") else "invalid int value: '1.5'"
     assert expected in err and len(err.splitlines()) == 1
     assert not out.exists()
 
 
-def test_ctrl_c_asks_the_run_to_stop_after_the_iteration():
-    with ppo.StopOnCtrlC() as stop:
-        os.kill(os.getpid(), signal.SIGINT)      # handled: no KeyboardInterrupt, a flag for the loop
-        time.sleep(0.05)
-        assert stop.asked
-        with pytest.raises(KeyboardInterrupt):  # a second Ctrl-C quits at once
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)
-    assert signal.getsignal(signal.SIGINT) is not stop._ask
+def test_ctrl_c_writes_the_checkpoint_and_resume_continues(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the middle of training (here: in the third rollout) writes the checkpoint of the
+    iterations that finished; --resume goes on from it to the budget."""
+    out = str(tmp_path / "run")
+    calls = {"n": 0}
+    real = ppo.collect_rollout
+
+    def interrupted_in_the_third(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+    monkeypatch.setattr(ppo, "collect_rollout", interrupted_in_the_third)
+    args = ppo.parse_args(TINY + ["--steps", "128", "--checkpoint-every", "10", "--no-eval", "--out", out])[0]
+    assert ppo.train(args)["checkpoint"] is None
+    assert "interrupted: checkpoint written" in capsys.readouterr().out
+    assert torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["state"]["iteration"] == 2
+    monkeypatch.setattr(ppo, "collect_rollout", real)
+    assert ppo.main(["--resume", out]) == 0
+    with open(os.path.join(out, "progress.csv")) as f:
+        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
 
 
-def test_checkpoint_for_another_policy_is_refused(tiny_run, capsys):
+def test_checkpoint_for_another_policy_is_refused(tiny_run, capfd):
     path = os.path.join(tiny_run, "checkpoint.pt")
     assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
-    err = capsys.readouterr().err.strip()
+    err = capfd.readouterr().err.strip()
     assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
 
 
@@ -1943,17 +2004,17 @@ def test_command_line_exit_code():
     assert result.returncode == 2 and "valid tasks" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, capsys):
+def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, capfd):
     ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
     other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
     torch.save(other_graph, tmp_path / "graph.pt")
     assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
-    assert "has another node structure than task spread_bread: hand links differ" in capsys.readouterr().err
+    assert "has another node structure (hand links, token or action sizes) than task spread_bread" in capfd.readouterr().err
     run = tmp_path / "other_task"
     run.mkdir()
     torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
     assert ppo.main(["--resume", str(run)]) == 2
-    assert "is for hand 'shadow', not 'artimano'" in capsys.readouterr().err
+    assert "is for hand 'shadow', not 'artimano'" in capfd.readouterr().err
 
 
 def test_physgraph_training_beats_its_lr0_control_and_the_noisy_replay(tmp_path):
@@ -1973,9 +2034,9 @@ def test_physgraph_training_beats_its_lr0_control_and_the_noisy_replay(tmp_path)
     assert trained["state"]["env_steps"] == control["state"]["env_steps"] == 16384
     args = ppo.Args(task="cut_bread", reference="clean")
     policy = trained["policy"].eval()
-    result = {name: ppo.evaluate(p.eval(), args, episodes=32, random_start=True, sample=True)
+    result = {name: evaltool.evaluate(p.eval(), args, episodes=32, random_start=True, sample=True)
               for name, p in (("trained", policy), ("control", control["policy"]),
-                              ("noisy replay", ppo.ReplayPolicy(policy.log_std)))}
+                              ("noisy replay", evaltool.ReplayPolicy(policy.log_std)))}
     for floor in ("control", "noisy replay"):
         assert result["trained"]["success"] >= result[floor]["success"] + 0.25, result
         assert result["trained"]["return"] >= 1.3 * result[floor]["return"], result
@@ -2063,12 +2124,12 @@ def test_reference_file_finger_names_must_be_the_hands_actuated_joints(reference
             tasks.reference_from_file(_edited(reference_file, tmp_path, rh_finger_names=edited), "artimano")
 
 
-def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capsys):
+def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capfd):
     out = str(tmp_path / "from_file")
     assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--out", out]) == 0
     ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
     assert ckpt["meta"]["task"] == reference_file and ckpt["meta"]["node_names"][-2:] == ["spoon", "bread"]
-    assert "| zero-action replay | frame 0 (perturbed) |" in capsys.readouterr().out
+    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
 
 
 def test_task_listing_names_tools_objects_and_zero_shot_pairs(capsys):
@@ -2087,7 +2148,8 @@ def test_task_listing_names_tools_objects_and_zero_shot_pairs(capsys):
 def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
     base = tasks.get(variant).zero_shot_of
     metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
-    assert ppo.node_structure(metas[0]) == ppo.node_structure(metas[1])
+    structure = [(m["node_names"][:-2], len(m["node_names"]), m["token_dim"], m["num_actions"], m["flat_dim"]) for m in metas]
+    assert structure[0] == structure[1]
     assert tasks.get(base).tool_xml != tasks.get(variant).tool_xml  # another tool
     # The same motion: the tool's speed over the reference follows the training task's.
     times = np.arange(int(round(tasks.get(base).duration * tasks.FPS)) + 1) / tasks.FPS
@@ -2095,10 +2157,10 @@ def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
     assert np.corrcoef(speed[0], speed[1])[0, 1] > 0.95
 
 
-def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
+def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
     path = os.path.join(tiny_run, "checkpoint.pt")
     assert ppo.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
-    out = capsys.readouterr().out
+    out = capfd.readouterr().out
     assert "zero-shot: a policy trained on spread_bread, evaluated on scoop_bowl" in out
     assert "| zero-action replay | frame 0 (perturbed) |" in out
     # Without --task, the checkpoint's own task is used; with another hand's graph it is refused.
@@ -2108,7 +2170,7 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capsys):
     with pytest.raises(ppo.UsageError, match="is for task 'spread_bread', not 'scoop_bowl'"):
         ppo.check_compatible(ckpt, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path)
     fewer_links = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][1:]})
-    with pytest.raises(ppo.UsageError, match="has another node structure than task scoop_bowl: hand links differ"):
+    with pytest.raises(ppo.UsageError, match=r"has another node structure \(hand links, token or action sizes\) than task scoop_bowl"):
         ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
 
 
@@ -2119,9 +2181,9 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     from tools import replay as replay_tool
     path = os.path.join(tiny_run, "checkpoint.pt")
     report = replay_tool.checkpoint_report(path, episodes=4)
-    policy, saved, env = ppo.load_for_eval(path, ppo.Args(eval=path))
-    for who, pol in (("policy", policy), ("replay", ppo.ReplayPolicy(policy.log_std))):
-        m = ppo.evaluate(pol, saved, 4, random_start=False)
+    policy, saved, env = evaltool.load_for_eval(path, ppo.Args(eval=path))
+    for who, pol in (("policy", policy), ("replay", evaltool.ReplayPolicy(policy.log_std))):
+        m = evaltool.evaluate(pol, saved, 4, random_start=False)
         assert report[who]["success_frame0_perturbed"] == m["success"]
         assert report[who]["E_t_cm"] == pytest.approx(m["E_t"], rel=1e-6)
         assert 0 < report[who]["mean_length_s"] <= env.num_frames / tasks.FPS
@@ -2129,8 +2191,8 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
     assert "success_frame0_perturbed" in capsys.readouterr().out
     zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
-    _, scoop_args, _ = ppo.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
-    scoop = ppo.evaluate(ppo.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
+    _, scoop_args, _ = evaltool.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
+    scoop = evaltool.evaluate(evaltool.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
     assert zero_shot["replay"]["E_t_cm"] == pytest.approx(scoop["E_t"], rel=1e-6)   # scoop_bowl's replay ...
     assert abs(zero_shot["replay"]["E_t_cm"] - report["replay"]["E_t_cm"]) > 1e-3      # ... not spread_bread's
     with pytest.raises(SystemExit) as exit_:
@@ -2287,8 +2349,8 @@ def _fake_finished_run(cfg, run, sr, e_t, seconds=60.0, eval_episodes=None):
     run_dir, args = cfg.run_dir(run), cfg.run_args(run)
     os.makedirs(run_dir, exist_ok=True)
     rows = []
-    for actions, who, _ in ppo.EVALUATION_ROWS:
-        for start, _ in ppo.EVALUATION_STARTS:
+    for actions, who, _ in evaltool.EVALUATION_ROWS:
+        for start, _ in evaltool.EVALUATION_STARTS:
             success = sr if who == "policy" else (0.25 if actions == "mean" else 0.5)
             rows.append({"actions": actions, "policy": who, "start": start, "success": success, "E_t": e_t,
                          "E_r": 10 * e_t, "E_j": 2 * e_t, "E_ft": 3 * e_t, "return": 100.0})
@@ -2305,22 +2367,6 @@ def _fake_progress(run_dir, env_steps, seconds):
         for i, (n, s) in enumerate(zip(env_steps, seconds)):
             writer.writerow({**{c: 0.5 for c in ppo.COLUMNS}, "iteration": i + 1, "env_steps": n, "seconds": s,
                              "success_rate": 0.1 * (i + 1), "env_reward": 10.0 + i, "kl_per_epoch": "0.1 0.1"})
-
-
-def test_table_reads_a_resumed_log_as_the_training_that_was_kept(tmp_path):
-    """Iterations 1-5, then a resume from the iteration-3 checkpoint that logged 4-5 and died,
-    then another from the same checkpoint that went on to 6 (ppo.py before it kept only the
-    checkpoint's rows): the rows of the last resume count from iteration 4 on."""
-    iterations = [1, 2, 3, 4, 5, 4, 5, 4, 5, 6]
-    _fake_progress(str(tmp_path), list(range(len(iterations))), list(range(len(iterations))))
-    with open(tmp_path / "progress.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    with open(tmp_path / "progress.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, ppo.COLUMNS)
-        writer.writeheader()
-        writer.writerows({**r, "iteration": i} for r, i in zip(rows, iterations))
-    progress = table_tool.read_progress(str(tmp_path))
-    assert progress["iteration"] == [1, 2, 3, 4, 5, 6] and progress["env_steps"] == [0, 1, 2, 7, 8, 9]
 
 
 def test_table_takes_mean_and_sample_std_over_seeds_marks_the_best_and_shows_the_paper(tmp_path):
@@ -2647,11 +2693,9 @@ def test_training_writes_the_report_and_the_mlp_has_no_attention(tiny_run, tmp_p
         assert f'<section id="{key}">' in page
     assert "<td>mlp, mean</td><td>frame 0 (perturbed)</td>" in page                 # the evaluation table
     assert "The MLP baseline has no attention" in page and "head 0" not in page
-    tables = []                                                                     # --no-report: the table only
-    monkeypatch.setattr(ppo, "evaluation_table", lambda *a, **k: tables.append(a) or "")
-    run = str(tmp_path / "no_report")
+    run = str(tmp_path / "no_report")                                               # --no-report: the table only
     assert ppo.main(TINY + ["--steps", "32", "--no-report", "--out", run]) == 0
-    assert len(tables) == 1 and not os.path.exists(os.path.join(run, "report.html"))
+    assert os.path.exists(os.path.join(run, "evaluation.json")) and not os.path.exists(os.path.join(run, "report.html"))
 
 
 def test_attention_rows_sum_to_one_and_the_bias_terms_sum_to_the_bias(policy):

@@ -20,6 +20,7 @@ import torch
 import torch.nn as nn
 
 import ppo
+import tasks
 
 EVAL_SEED = 1234   # env seed of every evaluation: the same starts for every policy and for the replay
 EVALUATION_ROWS = (  # (actions, policy, sample): the policy beside its floors
@@ -53,6 +54,12 @@ def load_for_eval(path, args, explicit=()):
     saved = dataclasses.replace(saved, precision=ppo.resolve_precision(saved.precision, args.device)[0])
     env = ppo.open_env(saved, num_envs=1)
     ppo.check_compatible(ckpt, saved, env, path, other_task_ok="task" in explicit)
+    trained_on = ckpt["meta"]["task"]
+    if trained_on != saved.task:
+        print(f"zero-shot: a policy trained on {trained_on}, evaluated on {saved.task}")
+        if (tasks.get(saved.task).zero_shot_of if saved.task in tasks.names() else "") != trained_on:
+            print(f"note: {saved.task} is not a zero-shot variant of {trained_on} (see --list-tasks); the node "
+                  f"structure matches, the task may not")
     policy = ppo.make_policy(saved.policy, env, **ppo.policy_options(saved))
     policy.load_state_dict(ckpt["policy"])
     return policy.to(torch.device(args.device)).eval(), saved, env
