@@ -167,17 +167,25 @@ def evaluate_run(run_dir):
         write_curve(run_dir, args)
 
 
+def checkpoint_flags(argv, flag, usage):
+    """ppo.py's flags of a tool that acts on the checkpoint named by --FLAG, checked as ppo.py checks
+    them, the torch threads set. Returns (Args, the names of the flags given)."""
+    args, explicit = ppo.parse_args(argv)
+    if not getattr(args, flag):
+        raise ppo.UsageError(usage)
+    ppo.validate(args)
+    torch.set_num_threads(args.threads)
+    return args, explicit
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         if argv and not argv[0].startswith("-"):
             evaluate_run(argv[0])
             return 0
-        args, explicit = ppo.parse_args(argv)
-        if not args.eval:
-            raise ppo.UsageError("usage: python -m tools.evaluate RUN_DIR | --eval CHECKPOINT [ppo.py flags]")
-        ppo.validate(args)
-        torch.set_num_threads(args.threads)
+        args, explicit = checkpoint_flags(argv, "eval", "usage: python -m tools.evaluate RUN_DIR | --eval CHECKPOINT "
+                                                        "[ppo.py flags]")
         policy, saved, _ = load_for_eval(args.eval, args, explicit)
         why = ppo.resolve_precision(args.precision, args.device)[1] if "precision" in explicit else "the checkpoint's"
         print(evaluation_table(policy, saved, saved.policy, ppo.provenance(saved, why)))

@@ -16,7 +16,7 @@ import torch
 
 import ppo
 import tasks
-from tools.evaluate import load_for_eval
+from tools.evaluate import checkpoint_flags, load_for_eval
 
 
 def play(path, args, explicit=()):
@@ -39,11 +39,7 @@ def play(path, args, explicit=()):
 
 def main(argv=None):
     try:
-        args, explicit = ppo.parse_args(argv)
-        if not args.play:
-            raise ppo.UsageError("usage: python -m tools.play --play CHECKPOINT [ppo.py flags]")
-        ppo.validate(args)
-        torch.set_num_threads(args.threads)
+        args, explicit = checkpoint_flags(argv, "play", "usage: python -m tools.play --play CHECKPOINT [ppo.py flags]")
         play(args.play, args, explicit)
     except ppo.UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
