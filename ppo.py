@@ -4,7 +4,6 @@
     python ppo.py --eval runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
     python ppo.py --resume runs/spread_bread_artimano_physgraph_s0   # continue an interrupted run
     python ppo.py --play runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
-    python ppo.py --report runs/spread_bread_artimano_physgraph_s0   # its report.html (also after training)
     python ppo.py --list-tasks                      # tasks, tools, objects, zero-shot pairs
     python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --task cut_apple   # zero-shot
     python ppo.py --task my_reference.npz           # train on a reference file (docs/tasks.md)
@@ -375,8 +374,7 @@ def write_log(csv_path, state, log, rollout, episodes, seconds, left_s=float("na
 
 def fresh_state(args):
     """Counters, budget used, the KL rule's lr and the budget quarters whose snapshot is saved."""
-    return {"iteration": 0, "env_steps": 0, "seconds": 0.0, "lr": args.lr, "episodes": 0, "successes": 0,
-            "curve_points": 0}
+    return {"iteration": 0, "env_steps": 0, "seconds": 0.0, "lr": args.lr, "curve_points": 0}
 
 
 def setup_run(args):
@@ -439,7 +437,7 @@ def train(args):
                 policy.update_normalizer(obs, all_sum_)
             rollout = Rollout(obs, args.horizon, env.num_actions, device)
         while budget_used(state, args) < 1.0:
-            t_start, finished_before = time.time(), len(episodes["length"])
+            t_start = time.time()
             obs = collect_rollout(env, policy, value_norm, obs, rollout, args.gamma, episodes)
             advantages, returns = rollout_advantages(policy, value_norm, rollout, obs, args)
             log = ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state)
@@ -447,8 +445,6 @@ def train(args):
             state["iteration"] += 1
             state["env_steps"] += rollout.reward.numel() * world_size()
             state["seconds"] += seconds
-            state["episodes"] += len(episodes["length"]) - finished_before
-            state["successes"] += int(np.sum(episodes["success"][finished_before:]))
             if main_rank:
                 write_log(path("progress.csv"), state, log, rollout, episodes, seconds, seconds_left(state, args))
             episodes = {k: v[-200:] for k, v in episodes.items()}
@@ -676,24 +672,20 @@ def resolve_precision(precision, device="cpu"):
             ("fp32", "auto: this CPU has no native bf16 (no AVX512-BF16 or AMX: it would be emulated)"))
 
 
-def git_commit():
-    """The checkout's commit ('+dirty' when tracked files differ from it), or 'unknown'."""
+def provenance(args, precision_why=""):
+    """Code ('+dirty': tracked files differ from the commit), libraries, machine, threads, precision."""
     try:   # --exclude=*: the commit itself, never a tag's name
         done = subprocess.run(["git", "describe", "--always", "--abbrev=12", "--dirty=+dirty", "--exclude=*"],
                               cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True, timeout=10)
+        commit = (done.returncode == 0 and done.stdout.strip()) or "unknown"
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return (done.returncode == 0 and done.stdout.strip()) or "unknown"
-
-
-def provenance(args, precision_why=""):
-    """Code, libraries, machine, threads and precision of a run."""
+        commit = "unknown"
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
     except OSError:
         cpu = None
-    return {"commit": git_commit(), "python": platform.python_version(), "torch": torch.__version__,
+    return {"commit": commit, "python": platform.python_version(), "torch": torch.__version__,
             "mujoco": envlib.mujoco.__version__, "numpy": np.__version__,
             "cpu": cpu or platform.processor() or platform.machine() or "unknown",
             "cpu_capability": torch.backends.cpu.get_cpu_capability(), "native_bf16": native_bf16(args.device),
