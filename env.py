@@ -5,8 +5,6 @@
     obs = env.reset()                                   # dict of batch-first torch tensors
     obs, reward, terminated, truncated, info = env.step(torch.zeros(64, env.num_actions))
 
-    python -m tools.replay cut_bread [--hand shadow] [--reference clean] [--save ref.npz]  # replay a reference
-
 Data flow, top to bottom:
 0. The reference from tasks/ (`tasks.load_reference`: demonstration or clean recipe, cached; or
    `tasks.reference_from_file`): per 60 Hz frame, PD targets and hand link, tip, tool, object poses.
@@ -18,12 +16,11 @@ Data flow, top to bottom:
    reads (`env.graph`: plain arrays, token types and their feature sizes).
 3. Stepping: all envs in MuJoCo's native threads (`mujoco.batch.Batch`), SUBSTEPS physics steps
    per 60 Hz control step. Actions are residuals on the reference PD targets: zeros replay it.
-4. Observations, built per token type from the state (named feature layouts), node positions,
-   contact matrix and a flat vector for the MLP; the reward as a dict of named terms scaled by
-   RewardConfig (`Env.reward_terms`); failure causes in `info`; failure and end-of-reference resets
-   (frame-0 starts perturbed by `tasks.perturbed_start`), divergence handling, episode metrics
-   E_t, E_r, E_j, E_ft, SR.
-The zero-action replay report for task authors is tools/replay.py (python -m tools.replay TASK).
+4. Observations per token type from the state (named feature layouts), node positions, contact
+   matrix and a flat vector for the MLP; the reward as named terms scaled by RewardConfig
+   (`Env.reward_terms`); failure causes in `info`; failure and end-of-reference resets (frame-0
+   starts perturbed by `tasks.perturbed_start`), divergence handling, metrics E_t, E_r, E_j, E_ft, SR.
+The zero-action replay report for task authors: `python -m tools.replay TASK [--hand H] [--save F]`.
 No Python loop runs over envs or links in `reset`/`step`.
 
 Shape letters (one meaning across the project): B envs, K reference frames, N graph nodes (L hand
@@ -66,7 +63,7 @@ FAIL_REF_TOUCH = -0.0005  # m: reference tip at least this deep in its part coun
 EPISODE_METRICS = ("E_t", "E_r", "E_j", "E_ft")  # an episode's mean errors (cm, deg): parts, part rotations, links, tips
 EPISODE_SUMS = EPISODE_METRICS + ("frames",)  # the columns of Env._sums: their running sums and the frame count
 TOOL_JOINT_SLOTS = 1  # joint features per part token: tools with up to this many joints share a policy
-TOKEN_LAYOUTS = ("release", "current")  # where contact enters the tokens (the first: the default): see link_layout
+TOKEN_LAYOUTS = ("release", "current", "shape")  # the first is the default: see link_layout and part_layout
 MAX_QVEL = 1e3  # a state with |qvel| beyond this (or non-finite) has diverged
 UNSTABLE_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
                      int(mujoco.mjtWarning.mjWARN_BADQACC)]
@@ -108,29 +105,28 @@ def _layout(*fields):
 
 
 def link_layout(tokens=TOKEN_LAYOUTS[0]):
-    """Per-link token features (all in the link's own wrist frame unless noted). `release` (the
-    default, as the authors' code): no contact, so that per-link contact reaches attention only
-    through the contact edge bias; `current` (the layout before): with the link's contact flag and
-    log(1 + force)."""
+    """Per-link token features, in the link's own wrist frame. `release` (the default, as the authors'
+    code) and `shape`: no contact (it reaches attention through the edge bias); `current`: + contact."""
     contact = (("contact", 1), ("contact_force", 1)) if tokens == "current" else ()
     return _layout(("pos_in_wrist", 3), ("rot_in_wrist", 6), ("lin_vel", 3), ("ref_pos_delta", 3), *contact)
 
 
 def state_layout(num_joints, num_fingers, tokens=TOKEN_LAYOUTS[0]):
-    """Per-hand state token: wrist pose and velocity (world), joints, reference deltas; with
-    `release` tokens also each fingertip's contact force (N) in the wrist frame and its norm."""
-    tips = (("tip_force", 4 * num_fingers),) if tokens == "release" else ()
+    """Per-hand state token: wrist pose, velocity (world), joints, reference deltas; with `release` and
+    `shape` tokens also each fingertip's contact force (N) in the wrist frame and its norm."""
+    tips = (("tip_force", 4 * num_fingers),) if tokens != "current" else ()
     return _layout(("wrist_pos", 3), ("wrist_rot", 6), ("wrist_lin_vel", 3), ("wrist_ang_vel", 3),
                    ("joint_pos", num_joints), ("joint_cos", num_joints), ("joint_sin", num_joints),
                    ("joint_vel", num_joints), ("ref_wrist_pos_delta", 3), ("ref_wrist_rot_delta", 3),
                    ("ref_joint_delta", num_joints), *tips)
 
 
-def part_layout():
-    """Tool and object tokens: pose in each wrist frame, velocity, reference deltas, tool joints (or zeros)."""
+def part_layout(tokens=TOKEN_LAYOUTS[0]):
+    """Tool, object: wrist-frame poses, velocity, reference deltas, tool joints; `shape` adds mass and BPS."""
+    shape = (("shape", tasks.SHAPE_DIM),) if tokens == "shape" else ()
     return _layout(("pos_in_right_wrist", 3), ("rot_in_right_wrist", 6), ("pos_in_left_wrist", 3),
                    ("rot_in_left_wrist", 6), ("lin_vel", 3), ("ang_vel", 3), ("ref_pos_delta", 3),
-                   ("ref_rot_delta", 3), ("joint_pos", TOOL_JOINT_SLOTS), ("ref_joint_delta", TOOL_JOINT_SLOTS))
+                   ("ref_rot_delta", 3), ("joint_pos", TOOL_JOINT_SLOTS), ("ref_joint_delta", TOOL_JOINT_SLOTS), *shape)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -188,10 +184,9 @@ def _hand_nodes(model, links, body_ids):
 
 
 def derive_graph(model, task, tokens=TOKEN_LAYOUTS[0]):
-    """Plain-array description of the graph and the tokens, the whole contract physgraph.py reads:
-    nodes (names, bone edges, finger, level, side), tokens (type, node, type names) and the
-    feature size of each token type (token_dim, of the `tokens` layout); body_ids maps nodes to
-    MuJoCo bodies."""
+    """Plain arrays, the whole contract physgraph.py reads: nodes (names, bone edges, finger, level, side),
+    tokens (type, node, type names), each type's feature size and fixed-scale features (token_dim,
+    token_fixed, of the `tokens` layout); body_ids maps nodes to MuJoCo bodies."""
     links = hands.hand_link_names(model)
     names = links + [task.tool_name, task.object_name]
     body_ids = np.array([model.body(n).id for n in names])
@@ -210,13 +205,16 @@ def derive_graph(model, task, tokens=TOKEN_LAYOUTS[0]):
     right = hands.hand_joints(model, SIDES[0])
     link_dim, state_dim = link_layout(tokens)[1], state_layout(len(right.names), len(right.fingers), tokens)[1]
     type_dim = {"rh_state": state_dim, "rh_link": link_dim, "lh_state": state_dim, "lh_link": link_dim,
-                "tool": part_layout()[1], "object": part_layout()[1]}
+                "tool": part_layout(tokens)[1], "object": part_layout(tokens)[1]}
+    shape = part_layout(tokens)[0].get("shape", slice(0, 0))   # features at fixed scales: no running normaliser
+    fixed = {n: list(range(shape.start, shape.stop)) if n in ("tool", "object") else [] for n in token_type_names}
     return {
         "node_names": names, "bone_edges": np.array(edges, dtype=np.int64),
         "node_finger": np.array(finger + [-1, -1]), "node_level": np.array(level + [-1, -1]),
         "node_side": np.array(side + [-1, -1]), "token_type": np.array(token_type),
         "token_node": np.array(token_node), "token_type_names": token_type_names,
         "token_dim": [type_dim[n] for n in token_type_names], "body_ids": body_ids,
+        "token_fixed": [fixed[n] for n in token_type_names],
     }
 
 
@@ -317,7 +315,7 @@ class Env:
             self.action_scale[hj.ctrl[hj.wrist[:3]]] = ACTION_SCALE_WRIST_POS
             self.action_scale[hj.ctrl[hj.wrist[3:]]] = ACTION_SCALE_WRIST_ROT
             self.action_scale[hj.ctrl[hj.finger]] = ACTION_SCALE_FINGER
-        self.link_slices, self.part_slices = link_layout(self.tokens)[0], part_layout()[0]
+        self.link_slices, self.part_slices = link_layout(self.tokens)[0], part_layout(self.tokens)[0]
         self.state_slices = state_layout(len(self.hjs[0].names), len(self.fingers), self.tokens)[0]
         self.fail_tip = np.array([FAIL_TIP[f] for _ in SIDES for f in self.fingers])  # (2D,)
         self.reward_tip = np.array([self.reward_config.fingertips[f] for _ in SIDES for f in self.fingers])  # (2D, 2)
@@ -356,6 +354,11 @@ class Env:
         self.link_token[g["token_node"][of_type("rh_link", "lh_link")]] = of_type("rh_link", "lh_link")
         dims = np.array(g["token_dim"])[token_type]
         self.flat_index = np.concatenate([t * self.token_dim + np.arange(d) for t, d in enumerate(dims)])
+        fixed = np.array([[f in g["token_fixed"][k] for f in range(self.token_dim)] for k in token_type])  # (T, F)
+        self.flat_fixed = fixed.reshape(-1)[self.flat_index]             # (flat_dim,) at fixed scales
+        if self.tokens == "shape":   # (2, SHAPE_DIM) tool, object: once per scene
+            self.part_shape = np.stack([tasks.shape_features(self.model, n) for n in (self.task.tool_name,
+                                                                                       self.task.object_name)])
         # (L + 4,) node of each wrist-frame pose, and its wrist (0 right, 1 left): see _relative_poses
         self.framed_node, self.framing_palm = np.r_[np.arange(L), L, L + 1, L, L + 1], np.r_[self.link_side, 0, 0, 1, 1]
         self.hand_qpos, self.hand_dof, self.hand_ctrl = (np.stack([getattr(hj, a) for hj in self.hjs])
@@ -553,7 +556,7 @@ class Env:
     def _part_tokens(self, s):
         """(B, 2, F_part) tool and object: pose in each wrist frame, velocity, reference deltas."""
         f, nxt, L, qpos, qvel = self.part_slices, s["nxt"], self.num_links, s["qpos"], s["qvel"]
-        parts = np.zeros((len(qpos), 2, part_layout()[1]), np.float32)
+        parts = np.zeros((len(qpos), 2, part_layout(self.tokens)[1]), np.float32)
         for k, name in enumerate(("right", "left")):
             parts[..., f[f"pos_in_{name}_wrist"]] = s["pos_in_wrist"][:, L + 2 * k: L + 2 * k + 2]
             parts[..., f[f"rot_in_{name}_wrist"]] = s["rot_in_wrist"][:, L + 2 * k: L + 2 * k + 2]
@@ -561,6 +564,8 @@ class Env:
         parts[..., f["ang_vel"]] = qvel[:, self.part_dof[:, None] + 3 + np.arange(3)]
         parts[..., f["ref_pos_delta"]] = self.ref_part_pose[nxt, :, :3] - s["pos"][:, L:]
         parts[..., f["ref_rot_delta"]] = s["ref_rot_delta"][:, 2:]
+        if "shape" in f:
+            parts[..., f["shape"]] = self.part_shape
         R = len(self.tool_joint_qpos)  # tool token only; the object is rigid
         parts[:, 0, f["joint_pos"].start: f["joint_pos"].start + R] = qpos[:, self.tool_joint_qpos]
         parts[:, 0, f["ref_joint_delta"].start: f["ref_joint_delta"].start + R] = \

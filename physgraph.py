@@ -26,15 +26,14 @@ once per forward for all layers. The last layer computes [POL]'s query row only 
 [POL] alone). Training runs the fused kernel of the last section (cfg.fused_attention), equal to
 plain_attention up to rounding. Why the priors are what they are: docs/policy.md.
 
-Shapes: B samples, N graph nodes, T tokens, T' = T + 1 with [POL] first, H heads, d token width,
-d_h = d / H head width, A actions, F features per token row.
+Shapes: B samples, N graph nodes, T tokens, T' = T + 1 with [POL] first, H heads, d token width, d_h = d / H
+head width, A actions, F features per token row.
 
 Usage:
     policy = PhysGraphPolicy(env.graph, num_actions, PRESETS['cpu'])   # env.graph: see PhysicalGraph
     mean, log_std, value = policy(obs)                  # obs: dict of batch-first tensors
     policy.update_normalizer(obs)                       # on rollout data, after the update that used it
     mean, log_std, value, info = policy(obs, return_attention=True)   # info['attention'], info['bias']
-    policy.bias.terms(obs['contact'], obs['pos'])       # the bias term by term
     PhysGraphPolicy(env.graph, num_actions, dataclasses.replace(cfg, use_bias=False))   # baseline: no bias
     MLPPolicy(flat_dim, num_actions)                    # baseline: ManipTrans-style MLP on obs['flat']
 """
@@ -63,8 +62,7 @@ class PhysGraphConfig:
     d0: int = 2                               # geometric term only for pairs with hop distance > d0
     n_serial_heads: int = 2                   # heads 0 .. n_serial-1 get the serial bonus
     n_synergy_heads: int = 2                  # the next n_synergy heads get the synergy bonus; rest: global
-    # initial priors (docs/policy.md, "Biases that act"): large enough to shape attention from the first forward
-    serial_prior: float = 3.0                 # initial alpha_ser
+    serial_prior: float = 3.0                 # initial alpha_ser (priors: docs/policy.md, "Biases that act")
     synergy_prior: float = 3.0                # initial alpha_syn
     contact_prior: float = 2.0                # initial b_edge[:, contact] above the other edge types
     geometric_prior: float = 1.0              # initial w_geo of every head
@@ -79,8 +77,7 @@ class PhysGraphConfig:
 
 
 PRESETS = {
-    # the paper's size: 4 x d64 layers, FFN 512, SiLU tokenizers 256-128, action head 1024-512;
-    # the paper gives no value-head size: 512-256 keeps the total at the paper's ~51% of ManipTrans
+    # the paper's size (4 x d64, FFN 512, tokenizers 256-128, action 1024-512); value 512-256: its ~51% of ManipTrans
     'paper': PhysGraphConfig(),
     # the fastest 8-head size measured on 2 CPU cores (python bench.py policy; docs/speed.md)
     'cpu': PhysGraphConfig(d_model=32, n_layers=2, d_ffn=128, tokenizer_hidden=(64,),
@@ -105,14 +102,17 @@ def count_parameters(module):
 # observation normaliser
 class RunningNorm(nn.Module):
     """Running mean / variance of a feature tensor of shape `shape` (float64, parallel Welford
-    combine of whole batches); forward returns (x - mean) / std clamped to +-NORM_CLIP.
-    Buffers, so that checkpoints carry them. Before the first update it is the identity."""
+    combine of whole batches); forward returns (x - mean) / std clamped to +-NORM_CLIP, but the
+    features where `fixed` (bool, `shape`) is True as they are (the env scaled them). Buffers, so
+    that checkpoints carry them. Before the first update it is the identity."""
 
-    def __init__(self, shape):
+    def __init__(self, shape, fixed=None):
         super().__init__()
         self.register_buffer('mean', torch.zeros(shape, dtype=torch.float64))
         self.register_buffer('var', torch.ones(shape, dtype=torch.float64))
         self.register_buffer('count', torch.zeros((), dtype=torch.float64))
+        self.register_buffer('fixed', torch.zeros(shape, dtype=torch.bool) if fixed is None else
+                             torch.as_tensor(fixed, dtype=torch.bool), persistent=False)
 
     @torch.no_grad()
     def update(self, x, all_reduce=None):
@@ -139,7 +139,8 @@ class RunningNorm(nn.Module):
         """x (..., *shape), or with `index` (..., len(index)): the features at those flat indices."""
         mean, var = (self.mean, self.var) if index is None else (self.mean.flatten()[index], self.var.flatten()[index])
         mean, std = mean.to(x.dtype), (var + NORM_EPS).sqrt().to(x.dtype)
-        return ((x - mean) / std).clamp(-NORM_CLIP, NORM_CLIP)
+        fixed = self.fixed if index is None else self.fixed.flatten()[index]
+        return torch.where(fixed, x, ((x - mean) / std).clamp(-NORM_CLIP, NORM_CLIP))
 
 
 # -----------------------------------------------------------------------------
@@ -148,7 +149,8 @@ class PhysicalGraph(nn.Module):
     """Static node- and token-space buffers derived from the env's graph description (a dict of
     lists / numpy arrays): node_names (N), bone_edges (E, 2), node_finger (N,) 0..4 or -1,
     node_level (N,) 0 palm, 1..3 along a finger, -1 tool/object, node_side (N,) 0 right, 1 left,
-    -1 tool/object, token_type (T,), token_type_names, token_node (T,), token_dim (per type).
+    -1 tool/object, token_type (T,), token_type_names, token_node (T,), token_dim (per type), and
+    optionally token_fixed (per type: the features the env gives at fixed scales, not normalised).
 
     Node space is extended by one virtual [POL] node at index N, so that one index gather lifts
     a node-space bias with its [POL] row and column to the token space (T + 1 tokens, [POL]
@@ -202,10 +204,11 @@ class PhysicalGraph(nn.Module):
         order = torch.argsort(token_type, stable=True)
         self.register_buffer('type_order_inverse', torch.argsort(order), persistent=False)
         self.tokens_per_type = torch.bincount(token_type, minlength=len(self.token_dim)).tolist()
-        # each token's own features (the first token_dim[type] of its row), tokens in type order:
-        # flat indices into a (T, F) token row, so that one gather drops the zero padding
+        # each token's own features (the first token_dim[type] of its row) in type order: one gather drops the padding
         feature_index = [t * F_max + f for t in order.tolist() for f in range(self.token_dim[token_type[t]])]
         self.register_buffer('feature_index', torch.tensor(feature_index), persistent=False)   # (n_features,)
+        fixed = graph.get('token_fixed', [[]] * len(self.token_dim))     # per type: features at fixed scales
+        self.token_fixed = torch.tensor([[f in fixed[k] for f in range(F_max)] for k in token_type.tolist()])  # (T, F)
 
     @staticmethod
     def extend(x):
@@ -412,7 +415,7 @@ class PhysGraphPolicy(nn.Module):
         self.cfg = cfg = cfg or PhysGraphConfig()
         self.graph = PhysicalGraph(graph, cfg.d_max, cfg.d0)
         g = self.graph
-        self.token_norm = RunningNorm((g.num_tokens, max(g.token_dim)))     # per token, per feature
+        self.token_norm = RunningNorm((g.num_tokens, max(g.token_dim)), g.token_fixed)   # per token, per feature
         self.tokenizer = Tokenizer(g, cfg)
         self.pol_token = nn.Parameter(torch.randn(1, 1, cfg.d_model) * TABLE_INIT_STD)   # e_POL
         self.bias = CompositeBias(g, cfg) if cfg.use_bias else None
@@ -424,8 +427,7 @@ class PhysGraphPolicy(nn.Module):
         self._init_transformer()
 
     def _init_transformer(self):
-        # tokenizers and heads: orthogonal (mlp); the transformer: normal(block_init_std), nanoGPT's layout at a
-        # larger std than its 0.02 so that attention moves the tokens from the start, residuals scaled by depth
+        # the transformer normal(block_init_std) (nanoGPT's layout, a larger std: attention acts from the start)
         for m in self.blocks.modules():
             if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, std=self.cfg.block_init_std)
@@ -454,8 +456,7 @@ class PhysGraphPolicy(nn.Module):
             if not self.cfg.contact_edges:                                  # ablation: no contact edges
                 contact = torch.zeros_like(contact)
             bias = BiasParts.of(self.bias, contact, pos) if fused else self.bias(contact, pos)   # (B, H, T', T')
-        # the tokenizer's and transformer's matmuls in bf16 where asked (the CPU's AMX units);
-        # normaliser, bias, softmax, final LayerNorm and heads stay fp32
+        # tokenizer and transformer matmuls in bf16 where asked; normaliser, bias, softmax, LayerNorm, heads fp32
         with torch.autocast('cpu', torch.bfloat16, enabled=self.cfg.bf16 and features.device.type == 'cpu'):
             h = torch.cat([self.pol_token.expand(B, -1, -1), self.tokenizer(features)], 1)   # (B, T', d)
             if return_attention:                    # the plain formula, every layer whole, with its map
@@ -481,9 +482,9 @@ class MLPPolicy(nn.Module):
     512-128-64 (ELU) shared by a linear action-mean head and a linear value head."""
 
     def __init__(self, flat_dim, num_actions, encoder=(512, 512, 512, 256), trunk=(512, 128, 64),
-                 log_std_init=PhysGraphConfig.log_std_init):
+                 log_std_init=PhysGraphConfig.log_std_init, fixed=None):
         super().__init__()
-        self.flat_norm = RunningNorm((flat_dim,))
+        self.flat_norm = RunningNorm((flat_dim,), fixed)                   # fixed (flat_dim,): not normalised
         self.encoder = nn.Sequential(mlp([flat_dim, *encoder], nn.SiLU, math.sqrt(2)), nn.SiLU())
         self.trunk = nn.Sequential(mlp([encoder[-1], *trunk], nn.ELU, math.sqrt(2)), nn.ELU())
         self.action_mean = layer_init(nn.Linear(trunk[-1], num_actions), ACTION_OUT_GAIN)

@@ -54,7 +54,7 @@ class Args:
     layers: int = flag(0, "PhysGraph transformer layers (0: the preset's)", low=0)
     prior_scale: float = flag(1.0, "factor on PhysGraph's initial bias priors (serial, synergy, contact, geometric)", low=0.0)
     no_contact_bias: bool = flag(False, "ablation: PhysGraph's edge term never sees contacts")
-    tokens: str = flag("release", "token layout: release (the authors') | current (+ contact per link token)", envlib.TOKEN_LAYOUTS)
+    tokens: str = flag("release", "token layout: release (the authors') | current (+ link contact) | shape (+ part BPS)", envlib.TOKEN_LAYOUTS)
     precision: str = flag("auto", "PhysGraph matmuls: bf16 (CPU autocast) | fp32 | auto (bf16 if native)", PRECISIONS)
     envs: int = flag(64, "number of parallel environments", low=1)
     steps: int = flag(409600, "env steps of the whole run, the lr schedule's length (0: --minutes only)", low=0)
@@ -107,7 +107,7 @@ def make_policy(name, env, preset="cpu", log_std_init=Args.log_std_init, precisi
     """A module whose forward(obs) gives (mean, log_std, value) for env's observations."""
     check_choice("policy", name, POLICIES)
     if name == "mlp":
-        return physgraph.MLPPolicy(env.flat_dim, env.num_actions, log_std_init=log_std_init)
+        return physgraph.MLPPolicy(env.flat_dim, env.num_actions, log_std_init=log_std_init, fixed=env.flat_fixed)
     check_choice("preset", preset, physgraph.PRESETS)
     check_choice("precision", precision, PRECISIONS)
     base = physgraph.PRESETS[preset]

@@ -20,6 +20,7 @@ The modules starting with `_` are not tasks. `_task.py` is the registry (`Task`,
   _demonstration.py   the demonstration recipe (the default): the true grasp plus the errors of
                       motion capture and retargeting, with their sources; the penetration report
   _reference_file.py  the .npz file schema: saving, loading, resampling to 60 Hz
+  _shape.py           a part's mass and BPS shape code, for the `shape` token layout
 Dependencies: task files import only `tasks`; the modules above import `hands`, mujoco, numpy
 and each other (`_task` first), never this file, so the package has no import cycle; env.py
 builds on them.
@@ -41,6 +42,7 @@ from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, dem
 from tasks._reference import (MAX_PENETRATION, RECIPES, SOURCE_HAND, Grasp, demonstration_reference,  # noqa: F401
                               load_reference, retarget_reference, synthesise_reference)
 from tasks._reference_file import REFERENCE_FILE_SCHEMA, reference_from_file, save_reference_file  # noqa: F401
+from tasks._shape import SHAPE_DIM, shape_features  # noqa: F401
 
 
 def table():
