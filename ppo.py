@@ -381,7 +381,7 @@ def setup_run(args):
     """A run's env, learner, counters and folder, fresh or from its checkpoint (--resume); a folder that
     holds a checkpoint only with --overwrite."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if args.device == "cuda" else "gloo")
+        dist.init_process_group("cpu:gloo,cuda:nccl" if args.device == "cuda" else "gloo")   # scalars stay on the CPU
     precision, precision_why = resolve_precision(args.precision, args.device)
     rank = get_rank()
     device = torch.device(f"cuda:{os.environ.get('LOCAL_RANK', '0')}" if args.device == "cuda" else args.device)
@@ -426,7 +426,7 @@ def train(args):
     args, device, run_dir, env, policy, value_norm, optimizer, state, prov, resumed = setup_run(args)
     main_rank, path = get_rank() == 0, lambda name: os.path.join(run_dir, name)
     if main_rank:
-        keep_logged(run_dir, state)
+        keep_logged(run_dir, state, fresh=not resumed)
     save = (lambda name="checkpoint.pt": save_checkpoint(path(name), policy, value_norm, optimizer, state, args,
                                                          env, prov)) if main_rank else (lambda name=None: None)
     episodes = {"length": [], "success": []}
@@ -450,36 +450,40 @@ def train(args):
             episodes = {k: v[-200:] for k, v in episodes.items()}
             while (args.curve_episodes and not args.no_eval and state["curve_points"] < CURVE_POINTS - 1
                    and budget_used(state, args) >= (state["curve_points"] + 1) / CURVE_POINTS):
-                state["curve_points"] += 1   # the weights at this quarter, for tools/evaluate.py's curve
-                save(snapshot_name(state["curve_points"]))
+                save(snapshot_name(state["curve_points"] + 1))   # the weights at this quarter, for the curve
+                state["curve_points"] += 1
             if state["iteration"] % args.checkpoint_every == 0:
                 save()
-    except KeyboardInterrupt:   # the iteration cut short is not counted: --resume runs it again
+    except KeyboardInterrupt:   # an iteration cut short in its rollout or update is not counted
         save()
-        print(f"interrupted: checkpoint written to {path('checkpoint.pt')}; continue with --resume {run_dir}")
+        if main_rank:
+            print(f"interrupted: checkpoint written to {path('checkpoint.pt')}; continue with --resume {run_dir}")
         return {"checkpoint": None, "policy": policy, "state": state}
     save()
+    if world_size() > 1:
+        dist.barrier()                                 # the checkpoint is written: the other ranks are done
     if main_rank:
         print(f"trained {state['env_steps']} env steps in {state['seconds'] / 60:.1f} min; checkpoint "
               f"{path('checkpoint.pt')}", flush=True)
         if not args.no_eval:   # in processes of their own: a finished run never fails on its report
-            run_tool("tools.evaluate", run_dir)
-            if not args.no_report and run_tool("tools.report", os.path.abspath(run_dir)) != 0:
+            if run_tool("tools.evaluate", run_dir) != 0:
+                print(f"evaluation failed; retry with python -m tools.evaluate {run_dir}", flush=True)
+            elif not args.no_report and run_tool("tools.report", os.path.abspath(run_dir)) != 0:
                 print(f"report not written; retry with --report {run_dir}", flush=True)
-    if world_size() > 1:
-        dist.barrier()                                 # the other ranks wait for rank 0's table
     return {"checkpoint": path("checkpoint.pt"), "policy": policy, "state": state}
 
 
-def keep_logged(run_dir, state):
-    """Only the checkpoint's iterations in progress.csv and its snapshots: a resumed run logs each once."""
+def keep_logged(run_dir, state, fresh):
+    """Only the checkpoint's iterations in progress.csv and its snapshots (a resumed run logs each once);
+    a fresh run (also --overwrite) starts without the former run's checkpoint and outputs."""
     progress, text = os.path.join(run_dir, "progress.csv"), io.StringIO()
     with open(progress, "a+", newline="") as f:
         f.seek(0)
         csv.writer(text).writerows([COLUMNS] + [row for row in list(csv.reader(f))[1:] if int(row[0]) <= state["iteration"]])
     write_atomic(progress, text.getvalue())
     stale = [snapshot_name(k) for k in range(state["curve_points"] + 1, CURVE_POINTS)]
-    for name in stale + ([] if state["iteration"] else ["curve.csv"]):
+    outputs = ["checkpoint.pt", "curve.csv", "evaluation.json", "evaluation.md", "report.html"]  # --overwrite
+    for name in stale + (outputs if fresh else []):
         if os.path.exists(os.path.join(run_dir, name)):
             os.remove(os.path.join(run_dir, name))
 
@@ -641,7 +645,7 @@ def validate(args):
         raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
     for f in dataclasses.fields(Args):   # choices again: Args may come from a checkpoint, not argparse
         if f.metadata["choices"]:
-            check_choice(f.name, getattr(args, f.name), f.metadata["choices"])
+            check_choice({"tokens": "token layout"}.get(f.name, f.name), getattr(args, f.name), f.metadata["choices"])
     if args.steps == 0 and args.minutes == 0:
         raise UsageError("--steps and --minutes are both 0: give at least one budget")
     if args.lr > args.lr_max:

@@ -1,7 +1,7 @@
 """The evaluation of a trained policy: SR, E_t, E_r, E_j, E_ft beside the zero-action replay, and
 the learning curve of a run from its snapshot checkpoints.
 
-    python -m tools.evaluate RUN_DIR                    # evaluation.json/.md and curve.csv (ppo.py runs it)
+    python -m tools.evaluate RUN_DIR [--device cpu]     # evaluation.json/.md and curve.csv (ppo.py runs it)
     python -m tools.evaluate --eval RUN/checkpoint.pt   # the table only (also `python ppo.py --eval ...`)
 
 Flags are ppo.py's (--eval-episodes, --task for a zero-shot variant, --device, --threads). Every
@@ -145,21 +145,26 @@ def write_curve(run_dir, args):
             continue
         policy, saved, _ = load_for_eval(path, args)
         m = evaluate(policy, saved, args.curve_episodes, random_start=False)
-        env_steps = ppo.load_checkpoint(path)["state"]["env_steps"]
-        rows.append([env_steps, k / ppo.CURVE_POINTS, m["success"], m["E_t"], args.curve_episodes])
-        print(f"curve check {k}/{ppo.CURVE_POINTS} at {env_steps} env steps: SR from perturbed frame 0 "
+        state = ppo.load_checkpoint(path)["state"]
+        share = k / ppo.CURVE_POINTS if k < ppo.CURVE_POINTS else min(1.0, ppo.budget_used(state, args))   # < 1: interrupted
+        rows.append([state["env_steps"], share, m["success"], m["E_t"], args.curve_episodes])
+        print(f"curve check {k}/{ppo.CURVE_POINTS} at {state['env_steps']} env steps: SR from perturbed frame 0 "
               f"(mean actions, {args.curve_episodes} episodes) {m['success']:.2f}", flush=True)
     text = io.StringIO()
     csv.writer(text).writerows([CURVE_COLUMNS] + rows)
     ppo.write_atomic(os.path.join(run_dir, "curve.csv"), text.getvalue())
 
 
-def evaluate_run(run_dir):
+def evaluate_run(run_dir, argv=()):
     """What ppo.py runs after training: the evaluation table (printed, and evaluation.json/.md in
-    RUN_DIR) and the learning curve, in the run's own settings, threads and provenance."""
+    RUN_DIR) and the learning curve, in the run's own settings, threads and provenance (but the
+    device, threads and episode counts given in argv)."""
     path = os.path.join(run_dir, "checkpoint.pt")
     ckpt = ppo.load_checkpoint(path)
-    args = ppo.Args(**ckpt["args"])
+    given, explicit = ppo.parse_args(argv)
+    keep = {k: getattr(given, k) for k in ("device", "threads", "eval_episodes", "curve_episodes") if k in explicit}
+    args = ppo.Args(**{**ckpt["args"], **keep})
+    ppo.validate(args)
     torch.set_num_threads(args.threads)
     policy, saved, _ = load_for_eval(path, args)
     print(evaluation_table(policy, saved, saved.policy, ckpt["provenance"], run_dir), flush=True)
@@ -182,7 +187,7 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         if argv and not argv[0].startswith("-"):
-            evaluate_run(argv[0])
+            evaluate_run(argv[0], argv[1:])
             return 0
         args, explicit = checkpoint_flags(argv, "eval", "usage: python -m tools.evaluate RUN_DIR | --eval CHECKPOINT "
                                                         "[ppo.py flags]")
