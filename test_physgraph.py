@@ -1,30 +1,36 @@
-"""Tests of the PhysGraph reference implementation: pytest test_physgraph.py (2 cores, minutes).
+"""Tests of the PhysGraph reference implementation: pytest test_physgraph.py (2 cores, minutes);
+pytest test_physgraph.py -m "not slow" is the quick loop, without the tests marked slow (trainings
+of more than a few iterations or with their evaluation, the gloo spawn, the report, --help
+subprocesses, the users of the tiny_run and report_run fixtures). The fixtures and helpers that
+several sections share are in conftest.py.
 
-1. physgraph.py: each bias term against a hand computation of the paper's formula on a small
-   hand-made graph, gradients of every parameter, batch independence, the no-bias ablation,
-   SDPA against explicit softmax attention, the running normaliser; the priors shape attention
-   at initialisation, the four bias terms sum to the bias, the bias parameters' own learning
-   rate, the bench.py bias measurements.
-2. env.py and tasks/: the graph derived from the MJCF, contacts against MuJoCo's own contact list
-   and forces against mj_contactForce (an articulated tool too), every task's reference against
-   the 5 mm penetration check and its zero-action replay for a second, the reference cache,
-   reward, failure causes and metrics on known states, determinism, bad actions, divergence.
-3. ppo.py: the PPO maths on hand-computed examples (log-probability, GAE with a truncated and
-   a terminated env, bootstrap, clipped surrogate and value loss, KL estimate and rule, budget,
-   value normaliser), final_obs before resets, the first ratio of every update at 1 for every
-   policy, training writes its CSV and checkpoint, resume restores every state exactly and
-   counts the budget over the whole run, eval, checkpoint round trips, every bad flag exits
-   with code 2 in one line, and a minute of PhysGraph training that beats its learning-rate-0
-   control and the noisy replay.
-4. Reference files (.npz round trip, resampling, malformed files), the task listing, zero-shot
-   evaluation across tasks of one node structure.
-5. Hands: graphs and couplings of Shadow, Allegro and Inspire, every task's scene for each, and
-   retargeted references (fingertip error, a one-second replay).
-6. bench.py table: aggregation over seeds, best marking, skipping and resuming runs, failures,
-   bad flags, the SVG chart, and a tiny end-to-end table against the runs' own evaluations.
-7. The run report: every section, a rendered frame, attention rows and bias terms.
+1. physgraph.py: the graph buffers; each bias term against a hand computation of the paper's
+   formula on a small hand-made graph, the terms sum to the bias, the priors shape attention at
+   initialisation; the attention paths (SDPA against explicit softmax attention, the fused kernel
+   against the plain formula, [POL]'s row alone in the last layer), batch independence, the
+   no-bias ablation; gradients of every parameter; bf16; the running normaliser; parameter counts.
+2. env.py, tasks/ and hands/: the graph derived from the MJCF, every task's reference against the
+   5 mm penetration check and its zero-action replay for a second, the reference cache and the
+   demonstration recipe, perturbed starts, contacts against MuJoCo's own contact list and forces
+   against mj_contactForce (an articulated tool too), reward, failure causes and metrics on known
+   states, determinism, resets, bad actions, divergence, the rotation helpers against MuJoCo, the
+   hand generators, Shadow, Allegro and Inspire (graphs, couplings, every task's scene, retargeted
+   references), reference files (.npz round trip, resampling, malformed files).
+3. ppo.py: the PPO maths on hand-computed examples (log-probability, GAE with a truncated and a
+   terminated env, clipped surrogate and value loss, KL estimate and rule, budget, value
+   normaliser, the bias parameters' learning rate), the bootstrap of truncated envs, two gloo
+   ranks against one process, training runs (CSV and checkpoint, the first ratio of every update
+   at 1 for every policy, the token layout, --layers, --prior-scale, --no-contact-bias, run
+   folders), checkpoints and resume (every state exactly, the budget over the whole run, Ctrl-C,
+   checkpoints of another run refused), every bad flag exits with code 2 in one line, the
+   precision flags, the import graph, and a minute of PhysGraph training that beats its
+   learning-rate-0 control and the noisy replay.
+4. The tooling: tools/evaluate.py (the evaluation table, the curve checks, a golden run),
+   zero-shot evaluation, the replay tool, SVG and PNG drawing, the bench.py table runner and its
+   statistics, the run report, --play, bench.py bias.
 """
 import ast
+import base64
 import contextlib
 import csv
 import dataclasses
@@ -32,9 +38,14 @@ import io
 import json
 import math
 import os
+import re
 import shutil
+import socket
+import struct
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
+import zlib
 
 import mujoco
 import numpy as np
@@ -48,64 +59,21 @@ import hands.rotation
 import physgraph as pg
 import ppo
 import tasks
+from conftest import (A, BONES, CFG, INDEX1, INDEX2, INDEX3, N, OBJECT, PALM, PALM_LINK_TOKEN, STATE_TOKEN, T,
+                      THUMB1, THUMB2, THUMB3, TINY, TOKEN_NODE, TOOL, make_obs, randomise_bias, report_of,
+                      small_graph, token_of)
+from tools import diagnostics, draw, stats
 from tools import evaluate as evaltool
+from tools import replay as replay_tool
+from tools import report as report_tool
+from tools import table as table_tool
 
 torch.set_num_threads(2)
 
 
 # ==============================================================================================
-# physgraph.py: the policy and its bias
+# physgraph.py: the policy, its graph and its bias
 # ==============================================================================================
-
-# one right hand (palm, thumb 1-3, index 1-3), a tool and an object
-NAMES = ['rh_palm', 'rh_thumb1', 'rh_thumb2', 'rh_thumb3', 'rh_index1', 'rh_index2', 'rh_index3', 'tool', 'object']
-PALM, THUMB1, THUMB2, THUMB3, INDEX1, INDEX2, INDEX3, TOOL, OBJECT = range(len(NAMES))
-BONES = [(PALM, THUMB1), (THUMB1, THUMB2), (THUMB2, THUMB3), (PALM, INDEX1), (INDEX1, INDEX2),
-         (INDEX2, INDEX3), (TOOL, PALM), (OBJECT, PALM), (TOOL, OBJECT)]
-N = len(NAMES)
-TOKEN_NODE = [PALM] + list(range(INDEX3 + 1)) + [TOOL, OBJECT]      # state token, 7 link tokens, tool, object
-TOKEN_TYPE = [0] + [1] * 7 + [2, 3]
-T = len(TOKEN_NODE)
-STATE_TOKEN, PALM_LINK_TOKEN = 1, 2                                   # token indices after [POL]
-
-
-def token_of(node):
-    """Index (with [POL] at 0) of the last token that maps to `node` (its link token)."""
-    return max(i for i, n in enumerate(TOKEN_NODE) if n == node) + 1
-A = 5                                                                 # actions
-
-
-def small_graph():
-    return dict(node_names=NAMES, bone_edges=np.array(BONES),
-                node_finger=np.array([-1, 0, 0, 0, 1, 1, 1, -1, -1]),
-                node_level=np.array([0, 1, 2, 3, 1, 2, 3, -1, -1]),
-                node_side=np.array([0, 0, 0, 0, 0, 0, 0, -1, -1]),
-                token_type=np.array(TOKEN_TYPE), token_type_names=['rh_state', 'rh_link', 'tool', 'object'],
-                token_node=np.array(TOKEN_NODE), token_dim=[5, 4, 6, 3])
-
-
-def make_obs(B, seed=0, contacts=()):
-    """contacts: (batch index, node u, node v) triples, made symmetric."""
-    g = torch.Generator().manual_seed(seed)
-    dims = small_graph()['token_dim']
-    tokens = torch.randn(B, T, max(dims), generator=g)
-    for t, ty in enumerate(TOKEN_TYPE):
-        tokens[:, t, dims[ty]:] = 0
-    contact = torch.zeros(B, N, N, dtype=torch.bool)
-    for b, u, v in contacts:
-        contact[b, u, v] = contact[b, v, u] = True
-    pos = torch.randn(B, N, 3, generator=g) * 0.05      # a few cm apart, so the RBF is not ~0
-    return dict(tokens=tokens, contact=contact, pos=pos, flat=tokens.flatten(1))
-
-
-def randomise_bias(bias, seed=1):
-    """Give every bias parameter a distinct random value, so that each term shows."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in bias.named_parameters():
-            p.copy_(torch.randn(p.shape, generator=g))
-        bias.log_sigma.fill_(math.log(0.07))
-
 
 def hop_by_bfs(u, v):
     frontier, seen, d = {u}, {u}, 0
@@ -149,15 +117,7 @@ def expected_bias(bias, cfg, contact, pos):
     return out
 
 
-CFG = dataclasses.replace(pg.PRESETS['cpu'], d_model=16, n_layers=2, d_ffn=32, tokenizer_hidden=(16,),
-                          action_hidden=(32,), value_hidden=(32,))
-
-
-@pytest.fixture
-def policy():
-    torch.manual_seed(0)
-    return pg.PhysGraphPolicy(small_graph(), A, CFG)
-
+# ---- graph buffers ----
 
 def test_hop_distance_and_static_masks(policy):
     g = policy.graph
@@ -185,6 +145,22 @@ def test_unreachable_nodes_clip_at_d_max():
     assert g.hop_distance[TOOL, OBJECT] == 5 and g.hop_distance[TOOL, PALM] == 5
     assert g.geometric_gate[TOOL, OBJECT] == 1
 
+
+def test_synergy_stays_within_one_hand():
+    names = ['rh_palm', 'rh_thumb1', 'rh_index1', 'lh_palm', 'lh_thumb1', 'lh_index1', 'tool', 'object']
+    graph = dict(node_names=names, bone_edges=[(0, 1), (0, 2), (3, 4), (3, 5), (6, 0), (6, 3), (7, 0), (7, 3), (6, 7)],
+                 node_finger=[-1, 0, 1, -1, 0, 1, -1, -1], node_level=[0, 1, 1, 0, 1, 1, -1, -1],
+                 node_side=[0, 0, 0, 1, 1, 1, -1, -1], token_type=[0, 0, 0, 1, 1, 1, 2, 3],
+                 token_type_names=['rh_link', 'lh_link', 'tool', 'object'], token_node=list(range(8)),
+                 token_dim=[3, 3, 2, 2])
+    g = pg.PhysicalGraph(graph, d_max=5, d0=2)
+    want = torch.eye(8)
+    want[1, 2] = want[2, 1] = want[4, 5] = want[5, 4] = 1      # thumb1-index1 within each hand only
+    assert torch.equal(g.synergy_mask, want)
+    assert g.hop_distance[1, 5] == 4                            # rh_thumb1 - rh_palm - tool - lh_palm - lh_index1
+
+
+# ---- the bias terms against the paper's formulas ----
 
 def test_composite_bias_equals_formula(policy):
     randomise_bias(policy.bias)
@@ -299,24 +275,57 @@ def test_contacts_do_not_leak_between_samples(policy):
             assert changed == (other == b)
 
 
-def backward_all(model, obs):
-    mean, log_std, value = model(obs)
-    weights = torch.randn(mean.shape)
-    ((mean * weights).sum() + value.sum() + log_std.sum()).backward()
-    return [name for name, p in model.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
+def test_bias_terms_sum_to_the_bias(policy):
+    randomise_bias(policy.bias)
+    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
+    terms = policy.bias.terms(obs['contact'], obs['pos'])
+    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
+    torch.testing.assert_close(sum(terms.values()), policy.bias(obs['contact'], obs['pos']))
+    assert (terms['geometric'][:, :, token_of(THUMB1), token_of(THUMB2)] == 0).all()   # hop 1 <= d0: gated
+    n_special = CFG.n_serial_heads + CFG.n_synergy_heads
+    assert (terms['anatomical'][:, n_special:] == 0).all()                           # global heads
+    b, g = policy.bias, policy.graph
+    spatial = b.lambda_spatial * b.spatial_table[:, g.hop_distance]                  # (H, N, N)
+    torch.testing.assert_close(terms['spatial'][0, :, 1:, 1:], spatial[:, g.token_to_node[1:]][:, :, g.token_to_node[1:]])
+    assert (terms['pol'][:, :, 1:, 1:] == 0).all() and (terms['spatial'][:, :, 0] == 0).all()
+    contact_pair = terms['edge'][0, :, token_of(THUMB3), token_of(TOOL)] - terms['edge'][1, :, token_of(THUMB3), token_of(TOOL)]
+    torch.testing.assert_close(contact_pair, b.lambda_edge * (b.edge_table[:, pg.EDGE_CONTACT] - b.edge_table[:, pg.EDGE_NONE]))
 
 
-def test_every_parameter_gets_a_gradient(policy):
-    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+def test_bias_terms_of_positions_without_contacts(policy):
+    """terms(None, pos): the edge term by the bones alone (as with no contact), the geometric term of pos."""
+    randomise_bias(policy.bias)
+    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
+    terms = policy.bias.terms(None, obs['pos'])
+    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
+    assert all(term.shape == (2, CFG.n_heads, T + 1, T + 1) for term in terms.values())
+    no_contact = policy.bias.terms(torch.zeros_like(obs['contact']), obs['pos'])
+    for name in terms:
+        torch.testing.assert_close(terms[name], no_contact[name], msg=name)
+    torch.testing.assert_close(sum(terms.values()), policy.bias(torch.zeros_like(obs['contact']), obs['pos']))
+
+
+def test_priors_shape_attention_from_the_first_forward(policy):
+    """At initialisation (Q K^T ~ 0) the serial heads put most of their mass on hop <= 1 pairs,
+    the synergy heads on synergy pairs, and a contact draws every head's attention to its pair."""
+    obs = make_obs(2, contacts=[(1, THUMB3, TOOL)])
     policy.update_normalizer(obs)
-    assert backward_all(policy, obs) == []
-    torch.manual_seed(0)
-    mlp = pg.MLPPolicy(obs['flat'].shape[1], A)
-    mlp.update_normalizer(obs)
-    assert backward_all(mlp, obs) == []
-    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
-    assert backward_all(no_bias, obs) == []
+    attention = policy(obs, return_attention=True)[3]['attention'][0]             # (B, H, T', T')
+    g = policy.graph
+    serial = g.lift(torch.nn.functional.pad(g.serial_mask, (0, 1, 0, 1)))[1:]     # (T, T'), token rows
+    synergy = g.lift(torch.nn.functional.pad(g.synergy_mask, (0, 1, 0, 1)))[1:]
+    n_ser, n_syn = CFG.n_serial_heads, CFG.n_synergy_heads
+    share = lambda heads, mask: (attention[:, heads, 1:] * mask).sum(-1).mean().item()
+    uniform = lambda mask: (mask.sum(-1) / (T + 1)).mean().item()
+    assert share(slice(0, n_ser), serial) > uniform(serial) + 0.3
+    assert share(slice(n_ser, n_ser + n_syn), synergy) > uniform(synergy) + 0.3
+    u, v = token_of(THUMB3), token_of(TOOL)
+    with_contact, without = attention[1, :, u, v], attention[0, :, u, v]            # (H,) each
+    assert (with_contact > 3 * without).all(), 'a contact should draw attention to its pair'
+    assert (with_contact[n_ser + n_syn:] > 1 / (T + 1)).all(), 'a global head should attend to a contact above uniform'
 
+
+# ---- attention paths ----
 
 def test_no_bias_ignores_contact_and_pos():
     torch.manual_seed(0)
@@ -425,6 +434,27 @@ def test_plain_attention_config_equals_the_fused_kernel():
         torch.testing.assert_close(grads[0][name], grads[1][name], atol=1e-6, rtol=1e-4, msg=name)
 
 
+# ---- gradients and precision ----
+
+def backward_all(model, obs):
+    mean, log_std, value = model(obs)
+    weights = torch.randn(mean.shape)
+    ((mean * weights).sum() + value.sum() + log_std.sum()).backward()
+    return [name for name, p in model.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
+
+
+def test_every_parameter_gets_a_gradient(policy):
+    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+    policy.update_normalizer(obs)
+    assert backward_all(policy, obs) == []
+    torch.manual_seed(0)
+    mlp = pg.MLPPolicy(obs['flat'].shape[1], A)
+    mlp.update_normalizer(obs)
+    assert backward_all(mlp, obs) == []
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    assert backward_all(no_bias, obs) == []
+
+
 def test_fused_attention_gradients_equal_the_plain_formula():
     # float64 finite differences through the chunked forward and hand-written backward
     g = torch.Generator().manual_seed(0)
@@ -472,58 +502,7 @@ def test_bf16_stays_close_and_trains_every_parameter():
     assert backward_all(fast, obs) == []
 
 
-def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capfd):
-    """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision;
-    a checkpoint of an older version is refused in one line."""
-    for precision in ("bf16", "fp32"):
-        out = str(tmp_path / precision)
-        assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
-                                "--out", out]) == 0
-        args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
-        policy, saved, env = evaltool.load_for_eval(args.eval, args)
-        assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
-        assert ppo.make_learner(saved, env)[0].cfg.bf16 == (precision == "bf16")   # what training builds
-    # a checkpoint of an older version (no provenance, no token layout) is refused in one line
-    path = os.path.join(out, "checkpoint.pt")
-    ckpt = torch.load(path, weights_only=False)
-    del ckpt["provenance"], ckpt["args"]["tokens"]
-    torch.save(ckpt, path)
-    capfd.readouterr()
-    assert ppo.main(["--eval", path]) == 2
-    err = capfd.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and "older ones are not read" in err
-
-
-@pytest.mark.parametrize("native", [False, True])
-def test_precision_auto_follows_the_hardware_and_an_explicit_flag_wins(tmp_path, monkeypatch, native):
-    """auto is bf16 where torch reports AVX512-BF16 or AMX, else fp32 (also on CUDA: the bf16 path is CPU
-    autocast); the run's first
-    line, its checkpoint and its evaluation.json say which ran and why; --precision X still wins."""
-    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
-    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-    assert ppo.Args().precision == "auto" and ppo.resolve_precision("auto")[0] == ("bf16" if native else "fp32")
-    assert ppo.resolve_precision("auto", "cuda")[0] == "fp32"
-    for flag, want in (("auto", "bf16" if native else "fp32"), ("fp32", "fp32"), ("bf16", "bf16")):
-        out = str(tmp_path / flag)
-        printed = io.StringIO()
-        evaluated = flag == "auto"   # the evaluation's provenance once: it is the run's (prov passed through)
-        with contextlib.redirect_stdout(printed):
-            assert ppo.main(TINY + ["--policy", "nobias", "--precision", flag, "--steps", "32", "--eval-episodes",
-                                    "1", "--no-report", "--out", out] + ([] if evaluated else ["--no-eval"])) == 0
-        first = printed.getvalue().splitlines()[0]
-        why = ("runs bf16 natively" if native else "has no native bf16") if flag == "auto" else f"--precision {flag}"
-        assert f"precision {want} (" in first and why in first, first
-        ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-        evaluation = json.loads(open(os.path.join(out, "evaluation.json")).read()) if evaluated else None
-        for prov in (ckpt["provenance"], *([evaluation["provenance"]] if evaluated else [])):
-            assert prov["precision"] == want and why in prov["precision_why"] and prov["native_bf16"] == native
-            assert prov["torch"] == torch.__version__ and prov["mujoco"] == mujoco.__version__
-            assert prov["numpy"] == np.__version__ and prov["cpu"] and prov["commit"]
-        assert ckpt["args"]["precision"] == want          # what ran, not 'auto'
-        assert evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())[0].cfg.bf16 == (want == "bf16")
-        if evaluated:
-            assert ppo.provenance_line(evaluation["provenance"]) in open(os.path.join(out, "evaluation.md")).read()
-
+# ---- the normaliser and the parameter count ----
 
 def test_running_norm_matches_numpy():
     rng = np.random.default_rng(0)
@@ -560,110 +539,11 @@ def test_parameter_count_and_presets():
         assert cfg.n_serial_heads + cfg.n_synergy_heads <= cfg.n_heads
 
 
-def test_synergy_stays_within_one_hand():
-    names = ['rh_palm', 'rh_thumb1', 'rh_index1', 'lh_palm', 'lh_thumb1', 'lh_index1', 'tool', 'object']
-    graph = dict(node_names=names, bone_edges=[(0, 1), (0, 2), (3, 4), (3, 5), (6, 0), (6, 3), (7, 0), (7, 3), (6, 7)],
-                 node_finger=[-1, 0, 1, -1, 0, 1, -1, -1], node_level=[0, 1, 1, 0, 1, 1, -1, -1],
-                 node_side=[0, 0, 0, 1, 1, 1, -1, -1], token_type=[0, 0, 0, 1, 1, 1, 2, 3],
-                 token_type_names=['rh_link', 'lh_link', 'tool', 'object'], token_node=list(range(8)),
-                 token_dim=[3, 3, 2, 2])
-    g = pg.PhysicalGraph(graph, d_max=5, d0=2)
-    want = torch.eye(8)
-    want[1, 2] = want[2, 1] = want[4, 5] = want[5, 4] = 1      # thumb1-index1 within each hand only
-    assert torch.equal(g.synergy_mask, want)
-    assert g.hop_distance[1, 5] == 4                            # rh_thumb1 - rh_palm - tool - lh_palm - lh_index1
-
-
-def test_priors_shape_attention_from_the_first_forward(policy):
-    """At initialisation (Q K^T ~ 0) the serial heads put most of their mass on hop <= 1 pairs,
-    the synergy heads on synergy pairs, and a contact draws every head's attention to its pair."""
-    obs = make_obs(2, contacts=[(1, THUMB3, TOOL)])
-    policy.update_normalizer(obs)
-    attention = policy(obs, return_attention=True)[3]['attention'][0]             # (B, H, T', T')
-    g = policy.graph
-    serial = g.lift(torch.nn.functional.pad(g.serial_mask, (0, 1, 0, 1)))[1:]     # (T, T'), token rows
-    synergy = g.lift(torch.nn.functional.pad(g.synergy_mask, (0, 1, 0, 1)))[1:]
-    n_ser, n_syn = CFG.n_serial_heads, CFG.n_synergy_heads
-    share = lambda heads, mask: (attention[:, heads, 1:] * mask).sum(-1).mean().item()
-    uniform = lambda mask: (mask.sum(-1) / (T + 1)).mean().item()
-    assert share(slice(0, n_ser), serial) > uniform(serial) + 0.3
-    assert share(slice(n_ser, n_ser + n_syn), synergy) > uniform(synergy) + 0.3
-    u, v = token_of(THUMB3), token_of(TOOL)
-    with_contact, without = attention[1, :, u, v], attention[0, :, u, v]            # (H,) each
-    assert (with_contact > 3 * without).all(), 'a contact should draw attention to its pair'
-    assert (with_contact[n_ser + n_syn:] > 1 / (T + 1)).all(), 'a global head should attend to a contact above uniform'
-
-
-def test_bias_terms_sum_to_the_bias(policy):
-    randomise_bias(policy.bias)
-    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
-    terms = policy.bias.terms(obs['contact'], obs['pos'])
-    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
-    torch.testing.assert_close(sum(terms.values()), policy.bias(obs['contact'], obs['pos']))
-    assert (terms['geometric'][:, :, token_of(THUMB1), token_of(THUMB2)] == 0).all()   # hop 1 <= d0: gated
-    n_special = CFG.n_serial_heads + CFG.n_synergy_heads
-    assert (terms['anatomical'][:, n_special:] == 0).all()                           # global heads
-    b, g = policy.bias, policy.graph
-    spatial = b.lambda_spatial * b.spatial_table[:, g.hop_distance]                  # (H, N, N)
-    torch.testing.assert_close(terms['spatial'][0, :, 1:, 1:], spatial[:, g.token_to_node[1:]][:, :, g.token_to_node[1:]])
-    assert (terms['pol'][:, :, 1:, 1:] == 0).all() and (terms['spatial'][:, :, 0] == 0).all()
-    contact_pair = terms['edge'][0, :, token_of(THUMB3), token_of(TOOL)] - terms['edge'][1, :, token_of(THUMB3), token_of(TOOL)]
-    torch.testing.assert_close(contact_pair, b.lambda_edge * (b.edge_table[:, pg.EDGE_CONTACT] - b.edge_table[:, pg.EDGE_NONE]))
-
-
-def test_bias_terms_of_positions_without_contacts(policy):
-    """terms(None, pos): the edge term by the bones alone (as with no contact), the geometric term of pos."""
-    randomise_bias(policy.bias)
-    obs = make_obs(2, contacts=[(0, THUMB3, TOOL)])
-    terms = policy.bias.terms(None, obs['pos'])
-    assert set(terms) == {'spatial', 'edge', 'geometric', 'anatomical', 'pol'}
-    assert all(term.shape == (2, CFG.n_heads, T + 1, T + 1) for term in terms.values())
-    no_contact = policy.bias.terms(torch.zeros_like(obs['contact']), obs['pos'])
-    for name in terms:
-        torch.testing.assert_close(terms[name], no_contact[name], msg=name)
-    torch.testing.assert_close(sum(terms.values()), policy.bias(torch.zeros_like(obs['contact']), obs['pos']))
-
-
-def test_bias_parameters_have_their_own_learning_rate():
-    e = envlib.Env("spread_bread", "artimano", num_envs=1)
-    args = ppo.Args(bias_lr_scale=10.0, lr=1e-4)
-    policy, _, optimizer = ppo.make_learner(args, e)
-    bias_group, rest = optimizer.param_groups[1], optimizer.param_groups[0]
-    assert {id(p) for p in bias_group["params"]} == {id(p) for p in policy.bias.parameters()}
-    assert len(rest["params"]) + len(bias_group["params"]) == len(list(policy.parameters()))
-    ppo.set_lr(optimizer, {}, 3e-4)
-    assert rest["lr"] == 3e-4 and bias_group["lr"] == pytest.approx(3e-3)
-    mlp_opt = ppo.make_learner(dataclasses.replace(args, policy="mlp"), e)[2]
-    assert len(mlp_opt.param_groups) == 1
-
-
-def test_bias_measurements_see_what_the_bias_sees():
-    """bench.py bias: contacts and positions move the full policy's actions and never the no-bias
-    policy's; a uniform-attention baseline is what it says."""
-    torch.manual_seed(0)
-    full = pg.PhysGraphPolicy(small_graph(), A, CFG)
-    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
-    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
-    for model in (full, no_bias):
-        model.update_normalizer(obs)
-    s_full, s_none = diagnostics.action_sensitivity(full, obs), diagnostics.action_sensitivity(no_bias, obs)
-    for key in ("no_contacts", "all_contacts", "positions_1cm"):
-        assert s_full[f"sensitivity_{key}"] > 0 and f"sensitivity_{key}" not in s_none   # not its inputs
-    assert s_none["sensitivity_tokens_swapped"] > 0
-    stats = diagnostics.attention_statistics(full, obs)
-    serial = full.graph.lift(torch.nn.functional.pad(full.graph.serial_mask, (0, 1, 0, 1)))[1:]
-    assert stats["serial_on_serial_pairs_uniform"] == pytest.approx((serial.sum(-1) / (T + 1)).mean().item())
-    assert stats["serial_on_serial_pairs"] > stats["serial_on_serial_pairs_uniform"]
-
-
 # ==============================================================================================
-# env.py: the batched MuJoCo environment
+# env.py, tasks/, hands/: the batched MuJoCo environment, its tasks and hands
 # ==============================================================================================
 
-@pytest.fixture(scope="module")
-def replay_env():
-    return envlib.Env("spread_bread", "artimano", num_envs=4, seed=0, random_start=False, reference="clean")
-
+# ---- the graph from the MJCF, every task's scene and replay ----
 
 def test_graph_is_derived_from_the_mjcf_body_tree(replay_env):
     e, g = replay_env, replay_env.graph
@@ -721,6 +601,30 @@ def test_every_task_builds_and_no_hand_link_is_5mm_inside_tool_or_object(name):
     assert any(p & side_bodies[1] and p & obj for p in pairs)
     assert ref["part_dist"].min() <= 0.0  # the reference brings tool and object into contact
 
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_zero_action_replay_holds_the_tool_and_touches_the_object_within_a_second(name):
+    """Every task's clean reference replayed with zero actions for a second: nothing ends or
+    diverges, tool and object stay within 1 cm of the reference and the hand links within 5 mm on
+    average, the tool makes the task's contact with the object, and both hands still hold their parts."""
+    e = envlib.Env(name, "artimano", num_envs=2, random_start=False, reference="clean")
+    e.reset()
+    touched, part_err, link_err = False, [], []
+    for _ in range(60):
+        obs, _, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+        assert info["diverged"] == 0 and not terminated.any() and not truncated.any()
+        touched |= bool(obs["contact"][:, e.num_links, e.num_links + 1].any())
+        err = e.tracking_errors()
+        assert err["part"].max() < envlib.FAIL_PART_POS  # tool and object stay with the reference
+        part_err.append(err["part"].max())
+        link_err.append(err["link"].mean())
+    assert max(part_err) < 0.01  # tool and object within 1 cm of the reference
+    assert np.mean(link_err) < 0.005  # hand links within 5 mm on average
+    assert touched  # the tool made the task's contact with the object (knife on bread, ...)
+    assert (e._force @ e.own_part_sensor.T > 0).all()  # both hands still hold their parts
+
+
+# ---- references: the cache, the demonstration recipe, perturbed starts ----
 
 def test_the_reference_cache_holds_what_the_recipe_makes():
     """A cached reference equals a fresh synthesis, array for array; a retargeted reference is
@@ -897,20 +801,7 @@ def test_perturbed_starts_move_each_part_with_its_palm():
         assert tasks.deepest_penetration(m, data, hand_bodies, parts) <= tasks.MAX_PENETRATION
 
 
-@pytest.mark.parametrize("name", tasks.names())
-def test_zero_action_replay_holds_the_tool_and_touches_the_object_within_a_second(name):
-    e = envlib.Env(name, "artimano", num_envs=2, random_start=False, reference="clean")
-    e.reset()
-    touched = False
-    for _ in range(60):
-        obs, _, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
-        assert info["diverged"] == 0 and not terminated.any() and not truncated.any()
-        touched |= bool(obs["contact"][:, e.num_links, e.num_links + 1].any())
-        err = e.tracking_errors()
-        assert err["part"].max() < envlib.FAIL_PART_POS  # tool and object stay with the reference
-    assert touched  # the tool made the task's contact with the object (knife on bread, ...)
-    assert (e._force @ e.own_part_sensor.T > 0).all()  # both hands still hold their parts
-
+# ---- contacts and forces against MuJoCo ----
 
 def _node_of_body(e):
     """Body id -> graph node: hand links are one body each, a part is its whole subtree."""
@@ -1078,93 +969,152 @@ def test_release_tokens_carry_tip_forces_in_the_state_token_and_no_link_contact(
             assert not np.array_equal(env._state_tokens(changed), env._state_tokens(state))
 
 
-def test_bias_diagnostics_remove_contact_where_the_layout_puts_it():
-    """bench.py bias's "contacts removed from the tokens": the link tokens' flag and force with
-    `current` tokens, the state tokens' fingertip forces with `release` tokens, nothing else."""
-    for tokens in envlib.TOKEN_LAYOUTS:
-        e = envlib.Env("spread_bread", num_envs=1, tokens=tokens)
-        mask = diagnostics.token_contact_features(e)                             # (T, F)
-        kind, cols = (("_link", [e.link_slices["contact"], e.link_slices["contact_force"]]) if tokens == "current"
-                      else ("_state", [e.state_slices["tip_force"]]))
-        want = torch.zeros_like(mask)
-        for t, type_id in enumerate(e.graph["token_type"]):
-            if e.graph["token_type_names"][type_id].endswith(kind):
-                for c in cols:
-                    want[t, c] = True
-        assert torch.equal(mask, want) and mask.any()
+# ---- reward, failures and metrics ----
+
+def test_reward_terms_on_known_states(replay_env):
+    e = replay_env
+    e.reset()  # exactly at reference frame 0
+    e._vel = np.zeros((e.num_envs, len(e.node_body), 3))
+    err = e.tracking_errors()
+    terms, scales = e.reward_terms(err), e.reward_config
+    assert np.allclose(err["link"], 0, atol=1e-9) and np.allclose(err["part"], 0, atol=1e-9)
+    assert terms["wrist_pos"] == pytest.approx(2 * scales.wrist_pos[0])
+    assert terms["fingertips"] == pytest.approx(2 * sum(w for w, _ in scales.fingertips.values()))
+    assert terms["part_pos"] == pytest.approx(2 * scales.part_pos[0])
+    assert not any(cause.any() for cause in e.failure_causes(err).values())
+    # Move the spoon 1 cm along x: its position term falls to 5 exp(-80 * 0.01).
+    adr = e.part_qpos[0]
+    e._qpos[:, adr] += 0.01
+    e.batch.forward()
+    err = e.tracking_errors()
+    terms = e.reward_terms(err)
+    assert err["part"][:, 0] == pytest.approx(0.01, abs=1e-9)
+    expected = scales.part_pos[0] * (np.exp(-scales.part_pos[1] * 0.01) + 1.0)
+    assert terms["part_pos"] == pytest.approx(expected)
+    # 3 cm is past the 2 cm failure threshold: the part_pos cause, and only that one.
+    e._qpos[:, adr] += 0.02
+    e.batch.forward()
+    causes = e.failure_causes(e.tracking_errors())
+    assert causes["part_pos"].all() and not any(v.any() for k, v in causes.items() if k != "part_pos")
 
 
-@pytest.mark.parametrize("policy", ppo.POLICIES)
-def test_every_policy_trains_on_release_tokens_and_the_layout_is_checked(tmp_path, policy, capfd):
-    """The three policies run on the `release` layout (the MLP on the same features flattened);
-    the layout is kept in the checkpoint, --eval reads it, and a checkpoint of one layout is
-    refused for the other in one line."""
-    out = str(tmp_path / policy)
-    assert ppo.main(TINY + ["--policy", policy, "--tokens", "release", "--steps", "32", "--no-eval", "--out", out]) == 0
-    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-    assert ckpt["args"]["tokens"] == "release" and ckpt["meta"]["tokens"] == "release"
-    policy_net, saved, env = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
-    assert saved.tokens == "release" and env.tokens == "release"
-    mean, log_std, value = policy_net(env.reset())
-    assert mean.shape == (1, env.num_actions) and torch.isfinite(mean).all() and torch.isfinite(value).all()
-    if policy == "mlp":
-        assert env.flat_dim == envlib.Env("spread_bread", num_envs=1, tokens="current").flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
-    capfd.readouterr()
-    assert ppo.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
-    assert "is for tokens 'release', not 'current'" in capfd.readouterr().err
+def test_a_failure_reports_its_cause_in_info(replay_env):
+    e = replay_env
+    e.reset()
+    for _ in range(envlib.FAIL_GRACE):
+        _, _, terminated, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+        assert not terminated.any() and not any(v.any() for v in info["failure_causes"].values())
+    e._qpos[1, e.part_qpos[0]] += 0.05  # the spoon of env 1 jumps 5 cm
+    _, _, terminated, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+    assert terminated.tolist() == [False, True, False, False]
+    assert info["failure_causes"]["part_pos"].tolist() == [False, True, False, False]
+    assert list(info["episode"]["env_ids"]) == [1]
 
 
-def test_layers_and_prior_scale_reach_the_policy_and_its_checkpoint(tmp_path):
-    """--layers sets the transformer depth, --prior-scale multiplies the four initial priors;
-    both are kept in the run's args, so --eval rebuilds the same model."""
-    e = envlib.Env("spread_bread", num_envs=1)
-    torch.manual_seed(0)
-    policy = ppo.make_policy("physgraph", e, "cpu", layers=3, prior_scale=0.1)
-    assert len(policy.blocks) == 3 and len(ppo.make_policy("physgraph", e, "cpu").blocks) == 2
-    b = policy.bias
-    assert b.alpha_serial.item() == pytest.approx(0.3) and b.alpha_synergy.item() == pytest.approx(0.3)
-    assert torch.allclose(b.geometric_weight, torch.full_like(b.geometric_weight, 0.1))
-    torch.manual_seed(0)
-    tenth = ppo.make_policy("physgraph", e, "cpu", prior_scale=0.1).bias.edge_table
-    torch.manual_seed(0)
-    full = ppo.make_policy("physgraph", e, "cpu").bias.edge_table             # the same noise, the prior 2.0
-    expected = torch.zeros_like(full)
-    expected[:, pg.EDGE_CONTACT] = 2.0 - 0.2
-    torch.testing.assert_close(full - tenth, expected)
-    out = str(tmp_path / "run")
-    assert ppo.main(TINY + ["--policy", "physgraph", "--layers", "3", "--prior-scale", "0.1", "--steps", "32",
-                            "--no-eval", "--out", out]) == 0
-    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
-    assert (saved.layers, saved.prior_scale, len(reloaded.blocks)) == (3, 0.1, 3)
-    assert reloaded.cfg.contact_edges and not saved.no_contact_bias
+def test_episode_metrics_average_errors_over_frames(replay_env):
+    e = replay_env
+    e.reset()
+    e._sums[:] = 0
+    sums = np.zeros(4)
+    for _ in range(5):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+        err = e.tracking_errors()
+        sums += [err["part"][0].mean() * 100, np.rad2deg(err["part_rot"][0]).mean(), err["link"][0].mean() * 100,
+                 err["tip"][0].mean() * 100]
+    metrics = e._finish(np.array([0]), np.array([False]))
+    for k, name in enumerate(("E_t", "E_r", "E_j", "E_ft")):
+        assert metrics[name][0] == pytest.approx(sums[k] / 5)
 
 
-def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
-    """--no-contact-bias (the ablation of the contact edge): the policy's output is the same
-    whatever obs['contact'] says, and equal to the full policy's with no contacts; the other bias
-    inputs still act; the flag is kept in the run's args, so --eval rebuilds the same model."""
-    e = envlib.Env("spread_bread", num_envs=4, seed=0)
-    torch.manual_seed(0)
-    full = ppo.make_policy("physgraph", e, "cpu").eval()
-    torch.manual_seed(0)
-    ablated = ppo.make_policy("physgraph", e, "cpu", contact_bias=False).eval()
-    N, obs = full.graph.num_nodes, e.reset()
-    contacts = {**obs, "contact": torch.rand(4, N, N) < 0.3}
-    none = {**obs, "contact": torch.zeros(4, N, N, dtype=torch.bool)}
-    with torch.no_grad():
-        torch.testing.assert_close(ablated(contacts)[0], ablated(none)[0], rtol=0, atol=0)
-        torch.testing.assert_close(ablated(contacts)[0], full(none)[0], rtol=0, atol=0)
-        assert not torch.equal(full(contacts)[0], full(none)[0])                      # the full one reads them
-        moved = {**none, "pos": none["pos"] + 0.05 * torch.randn(none["pos"].shape)}
-        assert not torch.equal(ablated(moved)[0], ablated(none)[0])                   # positions still act
-    out = str(tmp_path / "run")
-    assert ppo.main(TINY + ["--policy", "physgraph", "--no-contact-bias", "--steps", "32", "--no-eval",
-                            "--out", out]) == 0
-    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
-    assert saved.no_contact_bias and not reloaded.cfg.contact_edges
+# ---- determinism, resets, bad actions, divergence ----
+
+def test_fixed_seed_gives_identical_observations():
+    a = envlib.Env(num_envs=3, seed=7)
+    b = envlib.Env(num_envs=3, seed=7)
+    oa, ob = a.reset(), b.reset()
+    assert (a.frame == b.frame).all()
+    for _ in range(3):
+        act = torch.full((3, a.num_actions), 0.3)
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+    for k in oa:
+        assert torch.equal(oa[k], ob[k])
+    assert torch.equal(ra, rb)
 
 
-# One rotation module for the project: hands/rotation.py
+def test_final_obs_holds_the_rows_before_the_reset():
+    """At the end of the reference an env is reset; info['final_obs'] keeps its last observation,
+    one step on from the previous one, while the returned observation is its new start."""
+    e = envlib.Env("spread_bread", "artimano", num_envs=2, seed=0, random_start=False)
+    obs, zeros = e.reset(), torch.zeros(2, e.num_actions)
+    start_pos = obs["pos"].clone()
+    for _ in range(e.num_frames):
+        before = obs
+        obs, _, terminated, truncated, info = e.step(zeros)
+        if (terminated | truncated).any():
+            break
+    done = terminated | truncated
+    assert done.all() and "final_obs" in info
+    final = info["final_obs"]
+    step = (final["pos"] - before["pos"]).norm(dim=-1).max().item()
+    assert step < 0.02                                                     # one 60 Hz step from the last obs
+    assert torch.allclose(obs["pos"], start_pos, atol=1e-6)                # the reset rows: frame 0 again
+    assert (final["pos"] - obs["pos"]).norm(dim=-1).max().item() > 0.03   # far from the start
+
+
+def test_a_step_where_some_envs_reset_returns_their_restart_and_keeps_the_others():
+    """On a step where several but not all envs finish, the returned observation holds the finished envs'
+    new start (the observation of their reset state) and every other env's stepped state, and
+    final_obs holds every env's stepped state."""
+    e = envlib.Env("spread_bread", "artimano", num_envs=8, seed=0, nthread=1)
+    e.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        actions = torch.as_tensor(rng.uniform(-1, 1, (8, e.num_actions)), dtype=torch.float32)
+        obs, _, terminated, truncated, info = e.step(actions)
+        done = (terminated | truncated).numpy()
+        if 2 <= done.sum() < 8:
+            break
+    assert 2 <= done.sum() < 8, "no step where several but not all envs reset"
+    ids = np.nonzero(done)[0]
+    restart = e._tensors(e._observation(e._read_sensors(ids)))         # their reset state, observed again
+    for k, v in obs.items():
+        assert torch.equal(v[~done], info["final_obs"][k][~done]), k
+        assert torch.equal(v[ids], restart[k]), k
+        assert not torch.equal(v[ids], info["final_obs"][k][ids]) or k == "contact", k
+
+
+def test_bad_actions_raise_and_step_nothing(replay_env):
+    e = replay_env
+    e.reset()
+    qpos, frame = e._qpos.copy(), e.frame.copy()
+    with pytest.raises(ValueError, match="shape"):
+        e.step(torch.zeros(e.num_envs, e.num_actions + 1))
+    bad = torch.zeros(e.num_envs, e.num_actions)
+    bad[1, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        e.step(bad)
+    bad[1, 3] = float("inf")
+    with pytest.raises(ValueError):
+        e.step(bad)
+    assert np.array_equal(e._qpos, qpos) and np.array_equal(e.frame, frame)
+
+
+def test_diverging_env_is_reset_and_the_others_carry_on(replay_env):
+    e = replay_env
+    e.reset()
+    for _ in range(3):
+        e.step(torch.zeros(e.num_envs, e.num_actions))
+    e._qvel[2, :] = 1e9  # blow up env 2
+    obs, reward, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
+    assert info["diverged"] == 1
+    assert terminated[2] and not terminated[[0, 1, 3]].any()
+    assert e.steps[2] == 0 and (e.steps[[0, 1, 3]] == 4).all()
+    assert all(torch.isfinite(v.float()).all() for v in obs.values())
+    assert torch.isfinite(reward).all()
+
+
+# ---- rotation helpers: hands/rotation.py, one module for the project ----
 
 def _mju_axis_angle_mat(axis, angle):
     """(3, 3) rotation matrix of `angle` about `axis`, made by MuJoCo alone."""
@@ -1260,6 +1210,8 @@ def test_rotation_helpers_against_mujoco():
         assert getattr(envlib, name) is getattr(rot, name)
 
 
+# ---- hands: the generators, ArtiMANO, Shadow, Allegro, Inspire (one flag away), retargeting ----
+
 def test_hand_generators_reproduce_the_hand_files(tmp_path):
     """Every hands/make_<hand>.py, run as documented (its folder on sys.path, so it imports
     mjcf_common and rotation from there), writes its two MJCF files byte for byte as committed."""
@@ -1276,938 +1228,8 @@ def test_hand_generators_reproduce_the_hand_files(tmp_path):
                 assert (tmp_path / f"{hand}_{side}.xml").read_text() == committed.read(), f"{hand}_{side}.xml"
 
 
-def test_zero_actions_replay_the_reference_for_a_second(replay_env):
-    e = replay_env
-    e.reset()
-    part_err, link_err = [], []
-    for _ in range(60):
-        _, reward, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
-        assert not terminated.any() and not truncated.any()
-        err = e.tracking_errors()
-        part_err.append(err["part"].max())
-        link_err.append(err["link"].mean())
-    assert max(part_err) < 0.01  # tool and object within 1 cm of the reference
-    assert np.mean(link_err) < 0.005  # hand links within 5 mm on average
-    assert (e._force @ e.own_part_sensor.T > 0).all()  # both hands still hold their parts
-
-
-def test_reward_terms_on_known_states(replay_env):
-    e = replay_env
-    e.reset()  # exactly at reference frame 0
-    e._vel = np.zeros((e.num_envs, len(e.node_body), 3))
-    err = e.tracking_errors()
-    terms, scales = e.reward_terms(err), e.reward_config
-    assert np.allclose(err["link"], 0, atol=1e-9) and np.allclose(err["part"], 0, atol=1e-9)
-    assert terms["wrist_pos"] == pytest.approx(2 * scales.wrist_pos[0])
-    assert terms["fingertips"] == pytest.approx(2 * sum(w for w, _ in scales.fingertips.values()))
-    assert terms["part_pos"] == pytest.approx(2 * scales.part_pos[0])
-    assert not any(cause.any() for cause in e.failure_causes(err).values())
-    # Move the spoon 1 cm along x: its position term falls to 5 exp(-80 * 0.01).
-    adr = e.part_qpos[0]
-    e._qpos[:, adr] += 0.01
-    e.batch.forward()
-    err = e.tracking_errors()
-    terms = e.reward_terms(err)
-    assert err["part"][:, 0] == pytest.approx(0.01, abs=1e-9)
-    expected = scales.part_pos[0] * (np.exp(-scales.part_pos[1] * 0.01) + 1.0)
-    assert terms["part_pos"] == pytest.approx(expected)
-    # 3 cm is past the 2 cm failure threshold: the part_pos cause, and only that one.
-    e._qpos[:, adr] += 0.02
-    e.batch.forward()
-    causes = e.failure_causes(e.tracking_errors())
-    assert causes["part_pos"].all() and not any(v.any() for k, v in causes.items() if k != "part_pos")
-
-
-def test_a_failure_reports_its_cause_in_info(replay_env):
-    e = replay_env
-    e.reset()
-    for _ in range(envlib.FAIL_GRACE):
-        _, _, terminated, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
-        assert not terminated.any() and not any(v.any() for v in info["failure_causes"].values())
-    e._qpos[1, e.part_qpos[0]] += 0.05  # the spoon of env 1 jumps 5 cm
-    _, _, terminated, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
-    assert terminated.tolist() == [False, True, False, False]
-    assert info["failure_causes"]["part_pos"].tolist() == [False, True, False, False]
-    assert list(info["episode"]["env_ids"]) == [1]
-
-
-def test_episode_metrics_average_errors_over_frames(replay_env):
-    e = replay_env
-    e.reset()
-    e._sums[:] = 0
-    sums = np.zeros(4)
-    for _ in range(5):
-        e.step(torch.zeros(e.num_envs, e.num_actions))
-        err = e.tracking_errors()
-        sums += [err["part"][0].mean() * 100, np.rad2deg(err["part_rot"][0]).mean(), err["link"][0].mean() * 100,
-                 err["tip"][0].mean() * 100]
-    metrics = e._finish(np.array([0]), np.array([False]))
-    for k, name in enumerate(("E_t", "E_r", "E_j", "E_ft")):
-        assert metrics[name][0] == pytest.approx(sums[k] / 5)
-
-
-def test_fixed_seed_gives_identical_observations():
-    a = envlib.Env(num_envs=3, seed=7)
-    b = envlib.Env(num_envs=3, seed=7)
-    oa, ob = a.reset(), b.reset()
-    assert (a.frame == b.frame).all()
-    for _ in range(3):
-        act = torch.full((3, a.num_actions), 0.3)
-        oa, ra, *_ = a.step(act)
-        ob, rb, *_ = b.step(act)
-    for k in oa:
-        assert torch.equal(oa[k], ob[k])
-    assert torch.equal(ra, rb)
-
-
-def test_bad_actions_raise_and_step_nothing(replay_env):
-    e = replay_env
-    e.reset()
-    qpos, frame = e._qpos.copy(), e.frame.copy()
-    with pytest.raises(ValueError, match="shape"):
-        e.step(torch.zeros(e.num_envs, e.num_actions + 1))
-    bad = torch.zeros(e.num_envs, e.num_actions)
-    bad[1, 3] = float("nan")
-    with pytest.raises(ValueError, match="NaN"):
-        e.step(bad)
-    bad[1, 3] = float("inf")
-    with pytest.raises(ValueError):
-        e.step(bad)
-    assert np.array_equal(e._qpos, qpos) and np.array_equal(e.frame, frame)
-
-
-def test_diverging_env_is_reset_and_the_others_carry_on(replay_env):
-    e = replay_env
-    e.reset()
-    for _ in range(3):
-        e.step(torch.zeros(e.num_envs, e.num_actions))
-    e._qvel[2, :] = 1e9  # blow up env 2
-    obs, reward, terminated, truncated, info = e.step(torch.zeros(e.num_envs, e.num_actions))
-    assert info["diverged"] == 1
-    assert terminated[2] and not terminated[[0, 1, 3]].any()
-    assert e.steps[2] == 0 and (e.steps[[0, 1, 3]] == 4).all()
-    assert all(torch.isfinite(v.float()).all() for v in obs.values())
-    assert torch.isfinite(reward).all()
-
-
-# ==============================================================================================
-# ppo.py: the PPO maths, training, checkpoints, command line
-# ==============================================================================================
-
-def test_gaussian_log_prob_by_hand():
-    mean, log_std, action = torch.tensor([[0.0, 1.0]]), torch.tensor([0.0, math.log(2.0)]), torch.tensor([[1.0, 1.0]])
-    # dim 0: -(1/1)^2 / 2 - 0 - log(2 pi) / 2; dim 1: -0 - log 2 - log(2 pi) / 2
-    expected = -0.5 - math.log(2.0) - math.log(2 * math.pi)
-    assert ppo.gaussian_log_prob(mean, log_std, action).item() == pytest.approx(expected, abs=1e-6)
-
-
-def test_gae_of_a_three_step_rollout_with_a_truncated_and_a_terminated_env():
-    """gamma = lambda = 0.5. Env 0 is truncated at step 1 (its true final observation is worth 4),
-    env 1 terminates (fails) at step 2; neither may see the value after its episode's end."""
-    gamma = lam = 0.5
-    terminated = torch.tensor([[False, False], [False, False], [False, True]])
-    truncated = torch.tensor([[False, False], [True, False], [False, False]])
-    env_reward = torch.tensor([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
-    final_value = torch.tensor([[0.0, 9.0], [4.0, 9.0], [0.0, 9.0]])   # only a truncated row may use it
-    reward = ppo.bootstrap_truncated(env_reward, truncated, final_value, gamma)
-    assert reward.tolist() == [[1.0, 1.0], [4.0, 1.0], [3.0, 1.0]]      # 2 + 0.5 * 4; the failure gets nothing
-    values = torch.tensor([[0.5, 0.0], [1.0, 0.0], [1.5, 0.0]])
-    last_value = torch.tensor([2.0, 10.0])
-    adv, ret = ppo.compute_gae(reward, values, (terminated | truncated).float(), last_value, gamma, lam)
-    # env 0: step 2 delta = 3 + 0.5 * 2 - 1.5 = 2.5; step 1 (done) delta = 4 - 1 = 3, cut there;
-    #        step 0 delta = 1 + 0.5 * 1 - 0.5 = 1, gae = 1 + 0.25 * 3 = 1.75
-    # env 1: step 2 (done) 1; step 1: 1 + 0.25 * 1 = 1.25; step 0: 1 + 0.25 * 1.25 = 1.3125
-    assert adv.tolist() == [[1.75, 1.3125], [3.0, 1.25], [2.5, 1.0]]
-    assert torch.equal(ret, adv + values)
-
-
-class _TruncatingEnv:
-    """A stand-in env of 3 envs and 2-feature 'flat' observations: env 0 is truncated at step 1
-    and env 2 at steps 1 and 2 (their final observations differ from the reset ones), env 1
-    terminates at step 2. Rewards are 1 + step."""
-    truncated = torch.tensor([[False, False, False], [True, False, True], [False, False, True]])
-    terminated = torch.tensor([[False, False, False], [False, False, False], [False, True, False]])
-
-    def __init__(self):
-        self.s = 0
-
-    def step(self, actions):
-        s, self.s = self.s, self.s + 1
-        obs = {"flat": torch.full((3, 2), float(s + 1))}
-        info = {"final_obs": {"flat": torch.arange(6.0).view(3, 2) + 10 * (s + 1)}}
-        return obs, torch.full((3,), 1.0 + s), self.terminated[s], self.truncated[s], info
-
-
-def test_rollout_bootstraps_each_truncated_env_on_the_value_of_its_own_final_observation():
-    """collect_rollout values all final observations in one forward at the end of the rollout:
-    each truncated row gets gamma * V(its final observation), every other row its env reward."""
-    torch.manual_seed(0)
-    gamma, env = 0.5, _TruncatingEnv()
-    policy, value_norm = pg.MLPPolicy(2, 1), ppo.ValueNorm()
-    value_norm.update(torch.tensor([3.0, -1.0, 5.0]))                   # denormalising is not the identity
-    obs = {"flat": torch.zeros(3, 2)}
-    rollout = ppo.Rollout(obs, 3, 1, torch.device("cpu"))
-    ppo.collect_rollout(env, policy, value_norm, obs, rollout, gamma, {"length": [], "success": []})
-    expected = torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3])
-    with torch.no_grad():
-        for s, e in env.truncated.nonzero().tolist():
-            final = torch.arange(6.0).view(3, 2)[e:e + 1] + 10 * (s + 1)
-            expected[s, e] += gamma * value_norm.denormalize(policy({"flat": final})[2])[0]
-    torch.testing.assert_close(rollout.reward, expected)
-    assert torch.equal(rollout.env_reward, torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3]))
-    assert torch.equal(rollout.done, (env.truncated | env.terminated).float())
-
-
-def test_clipped_surrogate_and_clipped_value_loss_by_hand():
-    clip = 0.2
-    logp, old_logp = torch.tensor([math.log(1.5)]), torch.tensor([0.0])          # ratio 1.5, outside the clip
-    value, old_value, target = torch.tensor([0.5]), torch.tensor([0.0]), torch.tensor([1.0])
-    good = ppo.ppo_losses(logp, old_logp, torch.tensor([1.0]), value, old_value, target, clip)
-    bad = ppo.ppo_losses(logp, old_logp, torch.tensor([-1.0]), value, old_value, target, clip)
-    assert good["policy_loss"].item() == pytest.approx(-1.2)   # a good action's gain is clipped at 1 + clip
-    assert bad["policy_loss"].item() == pytest.approx(1.5)     # a bad action's loss is not
-    # the value moved 0.5 from its rollout value: clipped to 0.2, (0.2 - 1)^2 > (0.5 - 1)^2 wins
-    assert good["value_loss"].item() == pytest.approx(0.5 * 0.64)
-    assert good["approx_kl"].item() == pytest.approx(0.5 - math.log(1.5), abs=1e-6)
-    assert good["clipfrac"].item() == 1.0
-    inside = ppo.ppo_losses(torch.tensor([0.0]), torch.tensor([0.0]), torch.tensor([1.0]), torch.tensor([0.1]),
-                            torch.tensor([0.0]), target, clip)
-    assert inside["policy_loss"].item() == -1.0 and inside["approx_kl"].item() == 0.0
-    assert inside["value_loss"].item() == pytest.approx(0.5 * 0.81)
-
-
-def test_advantage_normalisation():
-    adv = ppo.normalize_advantages(torch.tensor([1.0, 2.0, 3.0, 6.0]))
-    assert adv.mean().item() == pytest.approx(0.0, abs=1e-6) and adv.std().item() == pytest.approx(1.0, abs=1e-5)
-
-
-def test_kl_rule_and_annealed_ceiling():
-    target = 0.002
-    assert ppo.kl_adapted_lr(1e-3, 5 * target, target, 1.0) == pytest.approx(1e-3 / 1.5)     # above the band
-    assert ppo.kl_adapted_lr(1e-3, 0.1 * target, target, 1.0) == pytest.approx(1.5e-3)       # below it
-    assert ppo.kl_adapted_lr(1e-3, target, target, 1.0) == 1e-3                                # inside it
-    assert ppo.kl_adapted_lr(1e-3, 0.1 * target, target, 1.2e-3) == 1.2e-3                    # the ceiling
-    assert ppo.kl_adapted_lr(1e-6, 5 * target, target, 1.0) == 1e-6                           # the floor
-    assert ppo.kl_adapted_lr(0.0, 0.0, target, 0.0) == 0.0                                      # lr 0 stays 0
-    args = ppo.Args(minutes=10, steps=4000)
-    assert ppo.budget_used({"seconds": 300.0, "env_steps": 1000}, args) == 0.5                 # minutes lead
-    assert ppo.budget_used({"seconds": 60.0, "env_steps": 3000}, args) == 0.75                 # steps lead
-    assert ppo.budget_used({"seconds": 1e9, "env_steps": 3000}, ppo.Args(minutes=0, steps=4000)) == 0.75
-    assert ppo.lr_ceiling(1e-3, 0.25) == pytest.approx(7.5e-4) and ppo.lr_ceiling(1e-3, 1.5) == pytest.approx(2e-5)
-
-
-def test_value_normaliser_equals_the_pooled_statistics():
-    norm, rng = ppo.ValueNorm(), np.random.default_rng(0)
-    chunks = [rng.normal(3.0, 2.0, n) for n in (64, 7, 300)]
-    for c in chunks:
-        norm.update(torch.tensor(c))
-    pooled = np.concatenate(chunks)
-    assert norm.mean.item() == pytest.approx(pooled.mean(), rel=1e-4)
-    assert norm.var.item() == pytest.approx(pooled.var(), rel=1e-4)
-    x = torch.tensor([1.0, 5.0])
-    assert torch.allclose(norm.denormalize(norm.normalize(x)), x, atol=1e-5)
-
-
-def test_final_obs_holds_the_rows_before_the_reset():
-    """At the end of the reference an env is reset; info['final_obs'] keeps its last observation,
-    one step on from the previous one, while the returned observation is its new start."""
-    e = envlib.Env("spread_bread", "artimano", num_envs=2, seed=0, random_start=False)
-    obs, zeros = e.reset(), torch.zeros(2, e.num_actions)
-    start_pos = obs["pos"].clone()
-    for _ in range(e.num_frames):
-        before = obs
-        obs, _, terminated, truncated, info = e.step(zeros)
-        if (terminated | truncated).any():
-            break
-    done = terminated | truncated
-    assert done.all() and "final_obs" in info
-    final = info["final_obs"]
-    step = (final["pos"] - before["pos"]).norm(dim=-1).max().item()
-    assert step < 0.02                                                     # one 60 Hz step from the last obs
-    assert torch.allclose(obs["pos"], start_pos, atol=1e-6)                # the reset rows: frame 0 again
-    assert (final["pos"] - obs["pos"]).norm(dim=-1).max().item() > 0.03   # far from the start
-
-
-def test_a_step_where_some_envs_reset_returns_their_restart_and_keeps_the_others():
-    """On a step where several but not all envs finish, the returned observation holds the finished envs'
-    new start (the observation of their reset state) and every other env's stepped state, and
-    final_obs holds every env's stepped state."""
-    e = envlib.Env("spread_bread", "artimano", num_envs=8, seed=0, nthread=1)
-    e.reset()
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        actions = torch.as_tensor(rng.uniform(-1, 1, (8, e.num_actions)), dtype=torch.float32)
-        obs, _, terminated, truncated, info = e.step(actions)
-        done = (terminated | truncated).numpy()
-        if 2 <= done.sum() < 8:
-            break
-    assert 2 <= done.sum() < 8, "no step where several but not all envs reset"
-    ids = np.nonzero(done)[0]
-    restart = e._tensors(e._observation(e._read_sensors(ids)))         # their reset state, observed again
-    for k, v in obs.items():
-        assert torch.equal(v[~done], info["final_obs"][k][~done]), k
-        assert torch.equal(v[ids], restart[k]), k
-        assert not torch.equal(v[ids], info["final_obs"][k][ids]) or k == "contact", k
-
-
-def _synthetic_rollout(env, S, seed):
-    """A rollout of S steps of env's batch with random observations, actions and rewards."""
-    g = torch.Generator().manual_seed(seed)
-    obs = env.reset()
-    rollout = ppo.Rollout(obs, S, env.num_actions, torch.device("cpu"))
-    for k, v in rollout.obs.items():
-        v.copy_(torch.rand(v.shape, generator=g) < 0.1 if v.dtype == torch.bool else torch.randn(v.shape, generator=g))
-    for t in (rollout.action, rollout.reward, rollout.value, rollout.logp):
-        t.copy_(torch.randn(t.shape, generator=g))
-    rollout.action.mul_(0.05)
-    rollout.done.copy_((torch.rand(rollout.done.shape, generator=g) < 0.05).float())
-    return rollout
-
-
-def _rows(rollout, rows):
-    """The envs `rows` of a rollout (a rank's share)."""
-    part = ppo.Rollout({k: v[0, rows] for k, v in rollout.obs.items()}, rollout.action.shape[0],
-                       rollout.action.shape[-1], torch.device("cpu"))
-    for name in ("action", "logp", "value", "reward", "env_reward", "done"):
-        getattr(part, name).copy_(getattr(rollout, name)[:, rows])
-    for k, v in part.obs.items():
-        v.copy_(rollout.obs[k][:, rows])
-    return part
-
-
-def _updates(rows, envs, S, iterations, out):
-    """PhysGraph updates on rows of one synthetic rollout (each rank its share); saves the result."""
-    torch.set_num_threads(1)
-    env = envlib.Env("spread_bread", "artimano", num_envs=envs, seed=0)
-    rollout = _rows(_synthetic_rollout(env, S, seed=3), rows)
-    n = rollout.reward.numel()
-    args = ppo.Args(minibatch=n, epochs=2, steps=10 ** 6, minutes=0, precision="fp32")  # fp32: pooling to float tolerance
-    torch.manual_seed(0)
-    policy, value_norm, optimizer = ppo.make_learner(args, env)
-    state = ppo.fresh_state(args)
-    policy.update_normalizer(rollout.flat(), ppo.all_sum_)
-    with torch.no_grad():  # the rollout as this policy would have collected it
-        mean, log_std, value = policy(rollout.flat())
-        rollout.action.copy_((mean + log_std.exp() * rollout.action.flatten(0, 1) / 0.05).view_as(rollout.action))
-        rollout.logp.copy_(ppo.gaussian_log_prob(mean, log_std, rollout.action.flatten(0, 1)).view_as(rollout.logp))
-        rollout.value.copy_(value.view_as(rollout.value))
-    for _ in range(iterations):
-        advantages, returns = ppo.compute_gae(rollout.reward, value_norm.denormalize(rollout.value), rollout.done,
-                                              torch.zeros(rollout.reward.shape[1]), args.gamma, args.gae_lambda)
-        ppo.ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state)
-    torch.save({"policy": policy.state_dict(), "value_norm": value_norm.state_dict(), "lr": state["lr"]}, out)
-
-
-def _rank_main(rank, world, port, envs, S, iterations, folder):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))
-    torch.distributed.init_process_group("gloo")
-    share = envs // world
-    _updates(slice(rank * share, (rank + 1) * share), envs, S, iterations, os.path.join(folder, f"rank{rank}.pt"))
-    torch.distributed.destroy_process_group()
-
-
-def test_two_gloo_ranks_update_as_one_process_on_the_pooled_data(tmp_path):
-    """One update from a rollout split across 2 ranks (gloo, CPU) gives the parameters and
-    normaliser statistics of one process on all of it, to float tolerance; after three updates
-    the two ranks hold identical parameters."""
-    import socket
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    envs, S = 8, 4
-    _updates(slice(None), envs, S, 1, str(tmp_path / "single.pt"))
-    torch.multiprocessing.spawn(_rank_main, args=(2, port, envs, S, 1, str(tmp_path)), nprocs=2)
-    single, ranks = torch.load(tmp_path / "single.pt"), [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
-    for key in ("policy", "value_norm"):
-        for name, value in single[key].items():
-            if value.is_floating_point():
-                assert torch.allclose(ranks[0][key][name].to(value.dtype), value, atol=2e-5, rtol=1e-4), name
-    assert ranks[0]["lr"] == single["lr"]
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    torch.multiprocessing.spawn(_rank_main, args=(2, port, envs, S, 3, str(tmp_path)), nprocs=2)
-    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
-    for name, value in ranks[0]["policy"].items():
-        assert torch.equal(value, ranks[1]["policy"][name]), name
-
-
-TINY = ["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
-        "--curve-episodes", "0", "--policy", "mlp", "--checkpoint-every", "1"]
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A 2-iteration MLP run; tests that change a run copy it first."""
-    out = str(tmp_path_factory.mktemp("run"))
-    assert ppo.main(TINY + ["--steps", "64", "--out", out]) == 0
-    return out
-
-
-def test_two_iterations_write_csv_and_checkpoint(tiny_run):
-    with open(os.path.join(tiny_run, "progress.csv")) as f:
-        rows = list(csv.DictReader(f))
-    assert [int(r["env_steps"]) for r in rows] == [32, 64]
-    assert all(float(r["steps_per_s"]) > 0 for r in rows)
-    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
-    assert ckpt["state"]["env_steps"] == 64 and ckpt["state"]["iteration"] == 2 and ckpt["state"]["seconds"] > 0
-    assert {"policy", "value_norm", "optimizer", "rng", "args", "meta"} <= set(ckpt)
-    assert "flat_norm.mean" in ckpt["policy"] and ckpt["policy"]["flat_norm.count"] > 0  # normaliser saved
-    assert not any(f.endswith(".tmp") for f in os.listdir(tiny_run))  # written atomically
-
-
-@pytest.mark.parametrize("policy", ppo.POLICIES)
-def test_first_ratio_of_every_update_is_one(policy, tmp_path):
-    """The update sees the observation statistics its rollout was collected under: before its
-    first gradient step the new and old log-probabilities agree to float precision (with
-    std 0.05 the old bug, statistics updated in between, gave ratios off by far more)."""
-    out = str(tmp_path / policy)
-    assert ppo.main(TINY + ["--policy", policy, "--steps", "96", "--no-eval", "--out", out]) == 0
-    with open(os.path.join(out, "progress.csv")) as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == 3 and all(float(r["first_ratio_dev"]) < 1e-4 for r in rows)
-
-
-@pytest.mark.parametrize("policy", ["physgraph", "mlp"])
-def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path):
-    out = str(tmp_path / "run")
-    args = TINY + ["--policy", policy, "--steps", "64", "--no-eval", "--out", out, "--checkpoint-every", "5"]
-    assert ppo.main(args) == 0
-    saved = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-    result = ppo.train(ppo.Args(**{**saved["args"], "resume": out, "steps": 64}))
-    again = torch.load(result["checkpoint"], weights_only=False)
-    for key in ("policy", "value_norm"):
-        assert saved[key].keys() == again[key].keys()
-        assert all(torch.equal(saved[key][k], again[key][k]) for k in saved[key])
-    assert len(saved["optimizer"]["state"]) == len(again["optimizer"]["state"]) > 0
-    for a, b in zip(saved["optimizer"]["state"].values(), again["optimizer"]["state"].values()):
-        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-    assert saved["optimizer"]["param_groups"] == again["optimizer"]["param_groups"]
-    assert torch.equal(saved["rng"]["torch"], again["rng"]["torch"])
-    assert all(saved["rng"][k] == again["rng"][k] for k in ("env", "env_start", "env_frame0"))
-    assert saved["state"] == again["state"] == result["state"]
-    # the in-memory policy is the one reloaded from the checkpoint (eval uses the reloaded one)
-    eval_args, _ = ppo.parse_args(["--eval", result["checkpoint"]])
-    reloaded, _, env = evaltool.load_for_eval(eval_args.eval, eval_args)
-    obs = env.reset()
-    for a, b in zip(result["policy"].eval()(obs), reloaded(obs)):
-        assert torch.equal(a, b)
-
-
-def test_resume_continues_the_count_budget_and_csv(tiny_run, tmp_path):
-    """A resumed run goes on counting steps and seconds, and logs each iteration once: the rows
-    written after its checkpoint (a run killed between checkpoints) are dropped and made again."""
-    run = str(tmp_path / "copy")
-    shutil.copytree(tiny_run, run)
-    first = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
-    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # an iteration lost with a kill
-        csv.DictWriter(f, ppo.COLUMNS).writerow({**{c: 0 for c in ppo.COLUMNS}, "iteration": 3, "env_steps": 96,
-                                                 "seconds": -3})
-    assert ppo.main(["--resume", run, "--steps", "96", "--no-eval"]) == 0
-    state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
-    assert state["env_steps"] == 96 and state["iteration"] == 3 and state["seconds"] > first["seconds"]
-    with open(os.path.join(run, "progress.csv")) as f:
-        rows = list(csv.DictReader(f))
-    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96] and float(rows[2]["seconds"]) > 0   # made again
-    assert float(rows[-1]["seconds"]) == pytest.approx(state["seconds"])   # minutes counted over the whole run
-
-
-def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
-    args, _ = ppo.parse_args(["--eval", os.path.join(tiny_run, "checkpoint.pt")])
-    policy, saved, env = evaltool.load_for_eval(args.eval, args)
-    again, _, _ = evaltool.load_for_eval(args.eval, args)
-    obs = env.reset()
-    for a, b in zip(policy(obs), again(obs)):
-        assert torch.equal(a, b)
-    ckpt = torch.load(args.eval, weights_only=False)
-    assert torch.equal(policy.flat_norm.mean, ckpt["policy"]["flat_norm.mean"])
-
-
-def test_eval_prints_the_table(tiny_run, capfd):
-    assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
-    out = capfd.readouterr().out
-    assert "| actions | start | SR |" in out
-    for row in ("| mlp, mean | frame 0 (perturbed) |", "| mlp, mean | random |", "| zero-action replay | frame 0 (perturbed) |",
-                "| zero-action replay | random |", "| mlp, sampled | random |", "| replay + the same noise | random |"):
-        assert row in out
-
-
-def _project_imports():
-    """{unit: set of units it imports}, read with ast from every .py file, imports inside functions
-    included. Units: env, physgraph, ppo, bench, and every module of tasks/, hands/ and tools/
-    (a package's __init__.py is the unit named by the package: `tasks`)."""
-    root = os.path.dirname(os.path.abspath(__file__))
-    packages = ("tasks", "hands", "tools")
-    submodules = {f"{p}.{f[:-3]}" for p in packages for f in os.listdir(os.path.join(root, p))
-                  if f.endswith(".py") and f != "__init__.py"}
-
-    def unit(module):
-        top, _, rest = module.partition(".")
-        if top in packages:
-            return f"{top}.{rest.split('.')[0]}" if f"{top}.{rest.split('.')[0]}" in submodules else top
-        return top if top in ("env", "physgraph", "ppo", "bench") else None
-    graph = {}
-    for folder in ("", "tasks", "hands", "tools"):
-        for name in sorted(os.listdir(os.path.join(root, folder))):
-            if not name.endswith(".py") or name.startswith("test_"):
-                continue
-            module = ".".join(filter(None, [folder, name[:-3]])).replace(".__init__", "")
-            me = module
-            deps = graph.setdefault(me, set())
-            for node in ast.walk(ast.parse(open(os.path.join(root, folder, name)).read())):
-                if isinstance(node, ast.Import):
-                    found = [unit(a.name) for a in node.names]
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    found = [unit(node.module)] + ([unit(f"{node.module}.{a.name}") for a in node.names]
-                                                   if node.module in packages else [])
-                else:
-                    continue
-                deps.update(d for d in found if d and d != me)
-    return graph
-
-
-def test_the_three_modules_import_no_tooling_and_no_import_forms_a_cycle():
-    """physgraph.py, env.py and ppo.py import nothing from bench.py or tools/; physgraph.py imports no
-    other project file; and the project's imports form no cycle (DESIGN: dependencies run one way)."""
-    graph = _project_imports()
-    for core in ("physgraph", "env", "ppo"):
-        assert not {d for d in graph[core] if d == "bench" or d.startswith("tools")}, (core, graph[core])
-    assert graph["physgraph"] == set()
-    tooling = {u for u in graph if u.startswith("tools") or u == "bench"}
-    for u in set(graph) - tooling:
-        assert not graph[u] & tooling, (u, graph[u] & tooling)
-    state = {}
-
-    def visit(u, path):
-        state[u] = "open"
-        for d in graph.get(u, ()):
-            assert state.get(d) != "open", f"import cycle: {' -> '.join(path + [u, d])}"
-            if d not in state:
-                visit(d, path + [u])
-        state[u] = "done"
-    for u in graph:
-        if u not in state:
-            visit(u, [])
-
-
-def test_no_function_of_the_three_modules_is_over_60_lines():
-    """physgraph.py, env.py and ppo.py read top to bottom: every function and method fits a screen."""
-    root = os.path.dirname(os.path.abspath(__file__))
-    for name in ("physgraph.py", "env.py", "ppo.py"):
-        for node in ast.walk(ast.parse(open(os.path.join(root, name)).read())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                assert node.end_lineno - node.lineno + 1 <= 60, f"{name}: {node.name} is {node.end_lineno - node.lineno + 1} lines"
-
-
-@pytest.mark.parametrize("command", [["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in
-                                     ("env", "params", "policy", "train", "bias", "all", "table")]
-                         + [["-m", "tools.report"], ["-m", "tools.rollout"]])
-def test_help_prints_and_exits_0(command):
-    """--help of ppo.py, bench.py and each bench.py subcommand: its usage on stdout, exit 0."""
-    done = subprocess.run([sys.executable, *command, "--help"], cwd=os.path.dirname(os.path.abspath(__file__)),
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and done.stdout.startswith("usage:") and not done.stderr, done.stderr
-
-
-def test_run_folder_is_named_by_the_run_and_never_written_over(tmp_path, monkeypatch, capsys):
-    """runs/<task>_<hand>_<policy>_s<seed>: another seed trains beside the first; the same run
-    again is refused in one line naming --resume and --out, exit 2, nothing touched; --overwrite
-    replaces it on purpose."""
-    monkeypatch.chdir(tmp_path)
-    argv = TINY + ["--steps", "32", "--no-eval"]
-    assert ppo.main(argv) == 0 and ppo.main(argv + ["--seed", "1"]) == 0
-    first, second = tmp_path / "runs" / "spread_bread_artimano_mlp_s0", tmp_path / "runs" / "spread_bread_artimano_mlp_s1"
-    assert (first / "checkpoint.pt").is_file() and (second / "checkpoint.pt").is_file()
-    before = {f: (first / f).read_bytes() for f in ("checkpoint.pt", "progress.csv")}
-    capsys.readouterr()
-    assert ppo.main(argv) == 2
-    err = capsys.readouterr().err
-    assert len(err.strip().splitlines()) == 1 and f"--resume {os.path.join('runs', first.name)}" in err and "--out" in err
-    assert {f: (first / f).read_bytes() for f in before} == before            # nothing touched
-    assert ppo.main(argv + ["--overwrite", "--steps", "64"]) == 0
-    assert torch.load(first / "checkpoint.pt", weights_only=False)["state"]["env_steps"] == 64
-
-
-def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
-    """Training saves the weights at 1/4, 1/2, 3/4 of the budget; after training tools/evaluate.py
-    writes curve.csv (SR from perturbed frame 0 of each, and of the final checkpoint); the same run
-    without the checks writes the same progress.csv (but its clock) and weights. A resumed run drops
-    the snapshots its checkpoint does not hold; a folder trained again on purpose gets its own curve."""
-    runs = {}
-    for episodes in ("0", "2"):
-        out = str(tmp_path / f"curve{episodes}")
-        assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", episodes, "--no-report",
-                                "--out", out]) == 0
-        with open(os.path.join(out, "progress.csv")) as f:
-            rows = [{k: v for k, v in r.items() if k not in ("steps_per_s", "seconds")} for r in csv.DictReader(f)]
-        runs[episodes] = (rows, torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["policy"], out)
-    assert runs["0"][0] == runs["2"][0] and len(runs["0"][0]) == 3
-    assert all(torch.equal(runs["0"][1][k], runs["2"][1][k]) for k in runs["0"][1])
-    assert not os.path.exists(os.path.join(runs["0"][2], "curve.csv"))
-    assert not any(f.startswith("snapshot") for f in os.listdir(runs["0"][2]))
-    run = runs["2"][2]
-    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == [f"snapshot_{k}of4.pt" for k in (1, 2, 3)]
-    with open(os.path.join(run, "curve.csv")) as f:
-        curve = list(csv.DictReader(f))
-    # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
-    assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
-    assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
-    ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
-    ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
-    torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
-    assert ppo.main(["--resume", run, "--no-eval"]) == 0            # nothing left to train
-    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == ["snapshot_1of4.pt"]
-    assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", "1", "--no-report", "--overwrite",
-                            "--out", run]) == 0
-    with open(os.path.join(run, "curve.csv")) as f:
-        assert [r["episodes"] for r in csv.DictReader(f)] == ["1"] * 4
-
-
-# curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
-# (`ppo.py --envs 4 --horizon 8 --minibatch 16 --epochs 1 --eval-episodes 2 --checkpoint-every 1 --policy nobias
-#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`)
-GOLDEN_CURVE_E_T = [0.4600997429372292, 0.45719545963620223, 0.4583331664311441, 0.4583331664311441]
-GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
-    ("mean", "policy", "frame0", 0.0, 0.4583331664311441, 0.4369594488551676),
-    ("mean", "policy", "random", 1.0, 0.2664214508768475, 0.1491587004096667),
-    ("mean", "replay", "frame0", 0.0, 0.46563769781041586, 0.4380040946144781),
-    ("mean", "replay", "random", 1.0, 0.2712650412488769, 0.1398920080979091),
-    ("sampled", "policy", "frame0", 0.0, 0.5696481715956032, 0.45436445318255475),
-    ("sampled", "policy", "random", 1.0, 0.3107483774293578, 0.164205818511927),
-    ("sampled", "replay", "frame0", 0.5, 0.6872678912258636, 0.45503881319958045),
-    ("sampled", "replay", "random", 1.0, 0.3114340886800884, 0.1559354000857805)]
-
-
-def test_the_evaluation_after_training_prints_what_the_in_loop_checks_printed(tmp_path):
-    """The evaluation moved out of the training loop into its own process (tools/evaluate.py, from
-    snapshot checkpoints): a fixed-seed run's curve.csv and evaluation.json are the numbers that the
-    in-loop checks wrote for the same run."""
-    out = str(tmp_path / "golden")
-    assert ppo.main(["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
-                     "--checkpoint-every", "1", "--policy", "nobias", "--task", "cut_bread", "--steps", "96",
-                     "--curve-episodes", "2", "--no-report", "--threads", "1", "--physics-threads", "1",
-                     "--out", out]) == 0
-    with open(os.path.join(out, "curve.csv")) as f:
-        assert [float(r["E_t"]) for r in csv.DictReader(f)] == GOLDEN_CURVE_E_T
-    rows = json.load(open(os.path.join(out, "evaluation.json")))["rows"]
-    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
-
-
-def test_readme_flag_table_lists_every_flag_with_its_default():
-    """The README's command-line table and Args (the one description of each flag) agree."""
-    readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "training.md")).read()
-    rows = {}
-    for line in readme.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if line.startswith("| `--") and len(cells) >= 3:
-            names = [n.strip(" `").split(" ")[0] for n in cells[0].split(",")]
-            defaults = [d.strip(" `") for d in cells[1].split(",")] if cells[1] else [""] * len(names)
-            rows.update(zip(names, defaults if len(defaults) == len(names) else [cells[1]] * len(names)))
-    for f in dataclasses.fields(ppo.Args):
-        name = "--" + f.name.replace("_", "-")
-        assert name in rows, f"{name} is missing from the README's flag table"
-        if isinstance(f.default, bool) or f.default == "":
-            continue
-        assert type(f.default)(rows[name]) == f.default, f"README gives {name} the default {rows[name]}, Args {f.default}"
-
-
-def test_each_iteration_line_shows_the_time_left():
-    """The left-time estimate is the mean rate so far applied to the budget not yet used."""
-    assert ppo.seconds_left({"seconds": 30.0, "env_steps": 1000}, ppo.Args(steps=4000, minutes=0)) == pytest.approx(90.0)
-    assert ppo.seconds_left({"seconds": 60.0, "env_steps": 10}, ppo.Args(steps=10 ** 6, minutes=2)) == pytest.approx(60.0)
-
-
-@pytest.mark.parametrize("argv, message", [
-    (["--task", "juggle"], "unknown task 'juggle'; valid tasks: brush_whiteboard,"),
-    (["--task", "/nonexistent/ref.npz"], "reference file not found: /nonexistent/ref.npz"),
-    (["--hand", "robotiq"], "argument --hand: invalid choice: 'robotiq' (choose from 'artimano',"),
-    (["--policy", "lstm"], "argument --policy: invalid choice: 'lstm' (choose from 'physgraph', 'nobias', 'mlp')"),
-    (["--precision", "fp16"], "argument --precision: invalid choice: 'fp16' (choose from 'auto', 'bf16', 'fp32')"),
-    (["--eval", "/nonexistent/checkpoint.pt"], "checkpoint not found: /nonexistent/checkpoint.pt"),
-    (["--envs", "many"], "argument --envs: invalid int value: 'many'"),
-    (["--bogus"], "unrecognized arguments: --bogus"),
-    (["--steps", "0", "--minutes", "0"], "--steps and --minutes are both 0"),
-    (["--envs", "4", "--horizon", "8", "--minibatch", "64"], "--minibatch must be at most --envs x --horizon = 32"),
-    (["--lr", "0.01"], "--lr must be at most --lr-max = 0.001; got 0.01"),
-    (["--device", "cuda", "--precision", "bf16"], "--precision bf16 is PhysGraph's CPU autocast path"),
-])
-def test_bad_input_exits_2_with_one_line(argv, message, capfd):
-    assert ppo.main(argv) == 2
-    err = capfd.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
-
-
-NUMERIC_FLAGS = {f.name: f.metadata["range"] for f in dataclasses.fields(ppo.Args) if f.metadata["range"][0] is not None}
-
-
-@pytest.mark.parametrize("flag", sorted(NUMERIC_FLAGS))
-def test_every_numeric_flag_out_of_range_exits_2_and_writes_nothing(flag, tmp_path, capsys):
-    low, high = NUMERIC_FLAGS[flag]
-    bad = high * 2 + 1 if high is not None and flag != "minutes" else low - 1
-    if flag == "log_std_init":
-        bad = high + 1
-    value = str(int(bad)) if isinstance(getattr(ppo.Args, flag), int) else str(float(bad))
-    out = tmp_path / "run"
-    option = "--" + flag.replace("_", "-")
-    assert ppo.main([option, value, "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith(f"error: argument {option}: must be") and len(err.splitlines()) == 1
-    assert not out.exists()
-    assert ppo.main([option, "nan" if value.count(".") else "1.5", "--out", str(out)]) == 2
-    err = capsys.readouterr().err.strip()
-    expected = f"argument {option}: must be" if value.count(".") else "invalid int value: '1.5'"
-    assert expected in err and len(err.splitlines()) == 1
-    assert not out.exists()
-
-
-def test_ctrl_c_writes_the_checkpoint_and_resume_continues(tmp_path, monkeypatch, capsys):
-    """Ctrl-C in the middle of training (here: in the third rollout) writes the checkpoint of the
-    iterations that finished; --resume goes on from it to the budget."""
-    out = str(tmp_path / "run")
-    calls = {"n": 0}
-    real = ppo.collect_rollout
-
-    def interrupted_in_the_third(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*a, **k)
-    monkeypatch.setattr(ppo, "collect_rollout", interrupted_in_the_third)
-    args = ppo.parse_args(TINY + ["--steps", "128", "--checkpoint-every", "10", "--no-eval", "--out", out])[0]
-    assert ppo.train(args)["checkpoint"] is None
-    assert "interrupted: checkpoint written" in capsys.readouterr().out
-    assert torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["state"]["iteration"] == 2
-    monkeypatch.setattr(ppo, "collect_rollout", real)
-    assert ppo.main(["--resume", out]) == 0
-    with open(os.path.join(out, "progress.csv")) as f:
-        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
-
-
-def test_checkpoint_for_another_policy_is_refused(tiny_run, capfd):
-    path = os.path.join(tiny_run, "checkpoint.pt")
-    assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
-    err = capfd.readouterr().err.strip()
-    assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
-
-
-def test_bench_bias_refuses_bad_checkpoints_in_one_line(tiny_run, capsys):
-    assert bench.main(["bias", os.path.join(tiny_run, "missing.pt")]) == 2
-    assert bench.main(["bias", os.path.join(tiny_run, "checkpoint.pt")]) == 2     # an MLP run
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "not found" in err[0] and "no bias" in err[1]
-
-
-def test_command_line_exit_code():
-    result = subprocess.run([sys.executable, "ppo.py", "--task", "nope"], capture_output=True, text=True,
-                            cwd=os.path.dirname(os.path.abspath(ppo.__file__)))
-    assert result.returncode == 2 and "valid tasks" in result.stderr and "Traceback" not in result.stderr
-
-
-def test_checkpoint_for_another_graph_or_task_is_refused(tiny_run, tmp_path, capfd):
-    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
-    other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
-    torch.save(other_graph, tmp_path / "graph.pt")
-    assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
-    assert "has another node structure (hand links, token or action sizes) than task spread_bread" in capfd.readouterr().err
-    run = tmp_path / "other_task"
-    run.mkdir()
-    torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
-    assert ppo.main(["--resume", str(run)]) == 2
-    assert "is for hand 'shadow', not 'artimano'" in capfd.readouterr().err
-
-
-def test_physgraph_training_beats_its_lr0_control_and_the_noisy_replay(tmp_path):
-    """The default PhysGraph policy, 16,384 env steps of PPO (about a minute) on cut_bread, whose
-    reference replay holds the knife but loses it under the training's action noise. Against a
-    control (the same run with learning rate 0; one epoch, since with lr 0 epochs change nothing)
-    and the noisy replay, over 32 random starts with sampled actions, the trained policy's SR and
-    episode return (the env's own reward, no bootstrapped values) are higher. Measured on the
-    clean reference: seed 0, 20,480 steps, evaluation seeds 1234 / 99: SR trained 0.72 / 0.72,
-    control 0.09 / 0.09, noisy replay 0.09 / 0.16, return 1999 against 528 (noisy replay); seed 1,
-    16,384 steps: SR 0.78 / 0.13 / 0.09, return 2256 / 501 / 578. Margins: SR 0.25, return 1.3x."""
-    common = ["--task", "cut_bread", "--reference", "clean", "--envs", "64", "--steps", "16384", "--minutes", "0",
-              "--no-eval"]
-    trained = ppo.train(ppo.parse_args(common + ["--out", str(tmp_path / "trained")])[0])
-    control = ppo.train(ppo.parse_args(common + ["--lr", "0", "--lr-max", "0", "--epochs", "1",
-                                                 "--out", str(tmp_path / "control")])[0])
-    assert trained["state"]["env_steps"] == control["state"]["env_steps"] == 16384
-    args = ppo.Args(task="cut_bread", reference="clean")
-    policy = trained["policy"].eval()
-    result = {name: evaltool.evaluate(p.eval(), args, episodes=32, random_start=True, sample=True)
-              for name, p in (("trained", policy), ("control", control["policy"]),
-                              ("noisy replay", evaltool.ReplayPolicy(policy.log_std)))}
-    for floor in ("control", "noisy replay"):
-        assert result["trained"]["success"] >= result[floor]["success"] + 0.25, result
-        assert result["trained"]["return"] >= 1.3 * result[floor]["return"], result
-    with open(tmp_path / "trained" / "progress.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == 8 and all(float(r["first_ratio_dev"]) < 1e-4 for r in rows)
-
-
-# ==============================================================================================
-# References from files, the task listing, zero-shot evaluation
-# ==============================================================================================
-
-@pytest.fixture(scope="module")
-def reference_file(tmp_path_factory):
-    task = tasks.get("spread_bread")
-    path = str(tmp_path_factory.mktemp("ref") / "spread_bread.npz")
-    tasks.save_reference_file(path, task, "artimano", tasks.load_reference(task, "artimano", "clean"))  # smooth: resampling is checked
-    return path
-
-
-@pytest.mark.parametrize("name", ["spread_bread", "shear_paper"])
-def test_reference_file_round_trip(name, tmp_path):
-    task = tasks.get(name)
-    ref = tasks.load_reference(task, "artimano")
-    path = str(tmp_path / f"{name}.npz")
-    tasks.save_reference_file(path, task, "artimano", ref)
-    loaded_task, loaded = tasks.reference_from_file(path, "artimano")
-    assert loaded_task.name == name and loaded["tool_joint"].shape == (len(ref["ctrl"]), len(task.tool_joints))
-    for key in ("ctrl", "tool_pose", "object_pose", "tool_joint", "link_pos", "link_mat", "tip_pos", "tip_dist"):
-        np.testing.assert_allclose(loaded[key], ref[key], atol=1e-9, err_msg=key)
-
-
-def test_reference_file_at_30_hz_is_resampled_to_60(reference_file, tmp_path):
-    data = dict(np.load(reference_file))
-    frames = len(data["tool_pose"])
-    half = {k: (v[::2] if v.dtype.kind == "f" and v.ndim and len(v) == frames else v) for k, v in data.items()}
-    half["fps"] = np.array(30.0)
-    np.savez(tmp_path / "half.npz", **half)
-    _, ref = tasks.reference_from_file(str(tmp_path / "half.npz"), "artimano")
-    _, full = tasks.reference_from_file(reference_file, "artimano")
-    assert len(ref["ctrl"]) == frames  # 301 frames at 60 Hz from 151 at 30 Hz
-    np.testing.assert_allclose(ref["ctrl"][::2], full["ctrl"][::2], atol=1e-9)  # the kept frames
-    assert np.abs(ref["ctrl"] - full["ctrl"]).max() < 1e-3  # the others, interpolated
-
-
-def _edited(path, tmp_path, **changes):
-    data = dict(np.load(path))
-    for key, value in changes.items():
-        if value is None:
-            del data[key]
-        else:
-            data[key] = value
-    np.savez(tmp_path / "edited.npz", **data)
-    return str(tmp_path / "edited.npz")
-
-
-@pytest.mark.parametrize("changes, message", [
-    ({"rh_wrist_quat": None}, "missing key 'rh_wrist_quat' (palm orientation in the world frame, quaternion w x y z; expected shape (K, 4))"),
-    ({"object_pose": np.zeros((5, 7))}, "key 'object_pose' has shape (5, 7) and dtype float64; expected numbers of shape (301, 7) = (K, 7)"),
-    ({"lh_finger_qpos": np.zeros((301, 3))}, "key 'lh_finger_qpos' has shape (301, 3) and dtype float64; expected numbers of shape (301, 22) = (K, G)"),
-    ({"tool_pose": np.zeros((301, 6))}, "key 'tool_pose' has shape (301, 6); expected (K, 7)"),
-    ({"tool": np.array("knife")}, "tool is 'knife', but task spread_bread with hand artimano needs 'spoon'"),
-    ({"rh_wrist_pos": np.full((301, 3), np.nan)}, "key 'rh_wrist_pos' contains NaN or infinite values"),
-    ({"task": np.array("juggle")}, "unknown task 'juggle'"),
-    ({"rh_wrist_quat": np.zeros((301, 4))}, "key 'rh_wrist_quat' has a zero quaternion (w x y z) at frame 0"),
-    ({"rh_finger_names": np.array("rh_index_mcp")}, "key 'rh_finger_names' must be a list of joint names of shape (G,)"),
-    ({"fps": np.array(1e5)}, "301 frames at 100000 Hz last less than two frames at 60 Hz"),
-    ({"lh_finger_qpos": np.full((301, 22), 50.0)}, "lh_finger_qpos of 'lh_thumb_cmc_flex' leaves its range"),
-])
-def test_malformed_reference_file_gives_one_line_naming_the_key(reference_file, tmp_path, capsys, changes, message):
-    path = _edited(reference_file, tmp_path, **changes)
-    assert ppo.main(["--task", path, "--minutes", "0.01"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert message in err and len(err.splitlines()) == 1
-
-
-def test_reference_file_finger_names_must_be_the_hands_actuated_joints(reference_file, tmp_path):
-    names = np.load(reference_file)["rh_finger_names"]
-    for edit, message in (({1: "rh_index_cmc"}, "'rh_index_cmc' is not an actuated finger joint of hand artimano"),
-                          ({1: names[0]}, f"'{names[0]}' appears twice")):
-        edited = names.copy()
-        for k, v in edit.items():
-            edited[k] = v
-        with pytest.raises(ValueError, match=message):
-            tasks.reference_from_file(_edited(reference_file, tmp_path, rh_finger_names=edited), "artimano")
-
-
-def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capfd):
-    out = str(tmp_path / "from_file")
-    assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--out", out]) == 0
-    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-    assert ckpt["meta"]["task"] == reference_file and ckpt["meta"]["node_names"][-2:] == ["spoon", "bread"]
-    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
-
-
-def test_task_listing_names_tools_objects_and_zero_shot_pairs(capsys):
-    assert ppo.main(["--list-tasks"]) == 0
-    out = capsys.readouterr().out
-    for name in ("cut_bread", "scoop_bowl", "pour_mug", "brush_whiteboard", "shear_paper", "spread_bread",
-                 "cut_apple", "shear_card", "pour_cup"):
-        task = tasks.get(name)
-        row = next(line for line in out.splitlines() if line.startswith(name + " "))
-        assert task.tool_name in row and task.object_name in row and f"{task.duration:.1f}s" in row
-    pairs = {n: tasks.get(n).zero_shot_of for n in tasks.names() if tasks.get(n).zero_shot_of}
-    assert pairs == {"cut_apple": "cut_bread", "shear_card": "shear_paper", "pour_cup": "pour_mug"}
-
-
-@pytest.mark.parametrize("variant", ["cut_apple", "shear_card", "pour_cup"])
-def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
-    base = tasks.get(variant).zero_shot_of
-    metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
-    structure = [(m["node_names"][:-2], len(m["node_names"]), m["token_dim"], m["num_actions"], m["flat_dim"]) for m in metas]
-    assert structure[0] == structure[1]
-    assert tasks.get(base).tool_xml != tasks.get(variant).tool_xml  # another tool
-    # The same motion: the tool's speed over the reference follows the training task's.
-    times = np.arange(int(round(tasks.get(base).duration * tasks.FPS)) + 1) / tasks.FPS
-    speed = [np.linalg.norm(np.diff(tasks.get(n).motion(times)["tool_pose"][:, :3], axis=0), axis=1) for n in (base, variant)]
-    assert np.corrcoef(speed[0], speed[1])[0, 1] > 0.95
-
-
-def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
-    path = os.path.join(tiny_run, "checkpoint.pt")
-    assert ppo.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
-    out = capfd.readouterr().out
-    assert "zero-shot: a policy trained on spread_bread, evaluated on scoop_bowl" in out
-    assert "| zero-action replay | frame 0 (perturbed) |" in out
-    # Without --task, the checkpoint's own task is used; with another hand's graph it is refused.
-    args, explicit = ppo.parse_args(["--eval", path])
-    ckpt = torch.load(path, weights_only=False)
-    env = envlib.Env("scoop_bowl", "artimano", num_envs=1)
-    with pytest.raises(ppo.UsageError, match="is for task 'spread_bread', not 'scoop_bowl'"):
-        ppo.check_compatible(ckpt, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path)
-    fewer_links = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][1:]})
-    with pytest.raises(ppo.UsageError, match=r"has another node structure \(hand links, token or action sizes\) than task scoop_bowl"):
-        ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
-
-
-def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
-    """`python -m tools.replay --checkpoint`: the policy's and the replay's frame-0 success and E_t are
-    those of ppo.evaluate on the same starts, on its own task and zero-shot on another; lengths are within
-    the episode, causes only for ended ones."""
-    from tools import replay as replay_tool
-    path = os.path.join(tiny_run, "checkpoint.pt")
-    report = replay_tool.checkpoint_report(path, episodes=4)
-    policy, saved, env = evaltool.load_for_eval(path, ppo.Args(eval=path))
-    for who, pol in (("policy", policy), ("replay", evaltool.ReplayPolicy(policy.log_std))):
-        m = evaltool.evaluate(pol, saved, 4, random_start=False)
-        assert report[who]["success_frame0_perturbed"] == m["success"]
-        assert report[who]["E_t_cm"] == pytest.approx(m["E_t"], rel=1e-6)
-        assert 0 < report[who]["mean_length_s"] <= env.num_frames / tasks.FPS
-        assert sum(report[who]["failure_causes"].values()) >= round(4 * (1 - m["success"]))
-    assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
-    assert "success_frame0_perturbed" in capsys.readouterr().out
-    zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
-    _, scoop_args, _ = evaltool.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
-    scoop = evaltool.evaluate(evaltool.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
-    assert zero_shot["replay"]["E_t_cm"] == pytest.approx(scoop["E_t"], rel=1e-6)   # scoop_bowl's replay ...
-    assert abs(zero_shot["replay"]["E_t_cm"] - report["replay"]["E_t_cm"]) > 1e-3      # ... not spread_bread's
-    with pytest.raises(SystemExit) as exit_:
-        replay_tool.main(["--checkpoint", os.path.join(tiny_run, "missing.pt")])
-    assert exit_.value.code == 2 and "checkpoint not found" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exit_:
-        replay_tool.main([])
-    assert exit_.value.code == 2 and "give a TASK or --checkpoint" in capsys.readouterr().err
-
-
-# ==============================================================================================
-# Hands: ArtiMANO, Shadow, Allegro, Inspire (one flag away), retargeting
-# ==============================================================================================
-
 FIVE = ["thumb", "index", "middle", "ring", "pinky"]
+
 HAND_FACTS = {  # links per hand, finger joints, finger actuators, coupled joints, fingers (FACTS.md 6)
     "artimano": (16, 22, 22, 0, FIVE),
     "shadow": (16, 22, 18, 4, FIVE),  # the two distal joints of each finger share an actuator
@@ -2294,14 +1316,919 @@ def test_retargeted_reference_fits_the_fingertips_and_replays_a_second(hand):
     assert obs["tokens"].shape == (2, 2 * (HAND_FACTS[hand][0] + 1) + 2, e.token_dim)
 
 
-# ==============================================================================================
-# bench.py table: the paper's Table I / II over seeds, resumable, with learning curves
-# ==============================================================================================
-import xml.etree.ElementTree as ET  # noqa: E402
+# ---- reference files ----
 
-from tools import diagnostics, draw  # noqa: E402
-from tools import report as report_tool  # noqa: E402
-from tools import table as table_tool  # noqa: E402
+@pytest.mark.parametrize("name", ["spread_bread", "shear_paper"])
+def test_reference_file_round_trip(name, tmp_path):
+    task = tasks.get(name)
+    ref = tasks.load_reference(task, "artimano")
+    path = str(tmp_path / f"{name}.npz")
+    tasks.save_reference_file(path, task, "artimano", ref)
+    loaded_task, loaded = tasks.reference_from_file(path, "artimano")
+    assert loaded_task.name == name and loaded["tool_joint"].shape == (len(ref["ctrl"]), len(task.tool_joints))
+    for key in ("ctrl", "tool_pose", "object_pose", "tool_joint", "link_pos", "link_mat", "tip_pos", "tip_dist"):
+        np.testing.assert_allclose(loaded[key], ref[key], atol=1e-9, err_msg=key)
+
+
+def test_reference_file_at_30_hz_is_resampled_to_60(reference_file, tmp_path):
+    data = dict(np.load(reference_file))
+    frames = len(data["tool_pose"])
+    half = {k: (v[::2] if v.dtype.kind == "f" and v.ndim and len(v) == frames else v) for k, v in data.items()}
+    half["fps"] = np.array(30.0)
+    np.savez(tmp_path / "half.npz", **half)
+    _, ref = tasks.reference_from_file(str(tmp_path / "half.npz"), "artimano")
+    _, full = tasks.reference_from_file(reference_file, "artimano")
+    assert len(ref["ctrl"]) == frames  # 301 frames at 60 Hz from 151 at 30 Hz
+    np.testing.assert_allclose(ref["ctrl"][::2], full["ctrl"][::2], atol=1e-9)  # the kept frames
+    assert np.abs(ref["ctrl"] - full["ctrl"]).max() < 1e-3  # the others, interpolated
+
+
+def _edited(path, tmp_path, **changes):
+    data = dict(np.load(path))
+    for key, value in changes.items():
+        if value is None:
+            del data[key]
+        else:
+            data[key] = value
+    np.savez(tmp_path / "edited.npz", **data)
+    return str(tmp_path / "edited.npz")
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"rh_wrist_quat": None}, "missing key 'rh_wrist_quat' (palm orientation in the world frame, quaternion w x y z; expected shape (K, 4))"),
+    ({"object_pose": np.zeros((5, 7))}, "key 'object_pose' has shape (5, 7) and dtype float64; expected numbers of shape (301, 7) = (K, 7)"),
+    ({"lh_finger_qpos": np.zeros((301, 3))}, "key 'lh_finger_qpos' has shape (301, 3) and dtype float64; expected numbers of shape (301, 22) = (K, G)"),
+    ({"tool_pose": np.zeros((301, 6))}, "key 'tool_pose' has shape (301, 6); expected (K, 7)"),
+    ({"tool": np.array("knife")}, "tool is 'knife', but task spread_bread with hand artimano needs 'spoon'"),
+    ({"rh_wrist_pos": np.full((301, 3), np.nan)}, "key 'rh_wrist_pos' contains NaN or infinite values"),
+    ({"task": np.array("juggle")}, "unknown task 'juggle'"),
+    ({"rh_wrist_quat": np.zeros((301, 4))}, "key 'rh_wrist_quat' has a zero quaternion (w x y z) at frame 0"),
+    ({"rh_finger_names": np.array("rh_index_mcp")}, "key 'rh_finger_names' must be a list of joint names of shape (G,)"),
+    ({"fps": np.array(1e5)}, "301 frames at 100000 Hz last less than two frames at 60 Hz"),
+    ({"lh_finger_qpos": np.full((301, 22), 50.0)}, "lh_finger_qpos of 'lh_thumb_cmc_flex' leaves its range"),
+])
+def test_malformed_reference_file_gives_one_line_naming_the_key(reference_file, tmp_path, capsys, changes, message):
+    path = _edited(reference_file, tmp_path, **changes)
+    assert ppo.main(["--task", path, "--minutes", "0.01"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_reference_file_finger_names_must_be_the_hands_actuated_joints(reference_file, tmp_path):
+    names = np.load(reference_file)["rh_finger_names"]
+    for edit, message in (({1: "rh_index_cmc"}, "'rh_index_cmc' is not an actuated finger joint of hand artimano"),
+                          ({1: names[0]}, f"'{names[0]}' appears twice")):
+        edited = names.copy()
+        for k, v in edit.items():
+            edited[k] = v
+        with pytest.raises(ValueError, match=message):
+            tasks.reference_from_file(_edited(reference_file, tmp_path, rh_finger_names=edited), "artimano")
+
+
+# ==============================================================================================
+# ppo.py: the PPO maths, training, checkpoints, command line
+# ==============================================================================================
+
+# ---- PPO maths ----
+
+def test_gaussian_log_prob_by_hand():
+    mean, log_std, action = torch.tensor([[0.0, 1.0]]), torch.tensor([0.0, math.log(2.0)]), torch.tensor([[1.0, 1.0]])
+    # dim 0: -(1/1)^2 / 2 - 0 - log(2 pi) / 2; dim 1: -0 - log 2 - log(2 pi) / 2
+    expected = -0.5 - math.log(2.0) - math.log(2 * math.pi)
+    assert ppo.gaussian_log_prob(mean, log_std, action).item() == pytest.approx(expected, abs=1e-6)
+
+
+def test_gae_of_a_three_step_rollout_with_a_truncated_and_a_terminated_env():
+    """gamma = lambda = 0.5. Env 0 is truncated at step 1 (its true final observation is worth 4),
+    env 1 terminates (fails) at step 2; neither may see the value after its episode's end."""
+    gamma = lam = 0.5
+    terminated = torch.tensor([[False, False], [False, False], [False, True]])
+    truncated = torch.tensor([[False, False], [True, False], [False, False]])
+    env_reward = torch.tensor([[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]])
+    final_value = torch.tensor([[0.0, 9.0], [4.0, 9.0], [0.0, 9.0]])   # only a truncated row may use it
+    reward = ppo.bootstrap_truncated(env_reward, truncated, final_value, gamma)
+    assert reward.tolist() == [[1.0, 1.0], [4.0, 1.0], [3.0, 1.0]]      # 2 + 0.5 * 4; the failure gets nothing
+    values = torch.tensor([[0.5, 0.0], [1.0, 0.0], [1.5, 0.0]])
+    last_value = torch.tensor([2.0, 10.0])
+    adv, ret = ppo.compute_gae(reward, values, (terminated | truncated).float(), last_value, gamma, lam)
+    # env 0: step 2 delta = 3 + 0.5 * 2 - 1.5 = 2.5; step 1 (done) delta = 4 - 1 = 3, cut there;
+    #        step 0 delta = 1 + 0.5 * 1 - 0.5 = 1, gae = 1 + 0.25 * 3 = 1.75
+    # env 1: step 2 (done) 1; step 1: 1 + 0.25 * 1 = 1.25; step 0: 1 + 0.25 * 1.25 = 1.3125
+    assert adv.tolist() == [[1.75, 1.3125], [3.0, 1.25], [2.5, 1.0]]
+    assert torch.equal(ret, adv + values)
+
+
+def test_clipped_surrogate_and_clipped_value_loss_by_hand():
+    clip = 0.2
+    logp, old_logp = torch.tensor([math.log(1.5)]), torch.tensor([0.0])          # ratio 1.5, outside the clip
+    value, old_value, target = torch.tensor([0.5]), torch.tensor([0.0]), torch.tensor([1.0])
+    good = ppo.ppo_losses(logp, old_logp, torch.tensor([1.0]), value, old_value, target, clip)
+    bad = ppo.ppo_losses(logp, old_logp, torch.tensor([-1.0]), value, old_value, target, clip)
+    assert good["policy_loss"].item() == pytest.approx(-1.2)   # a good action's gain is clipped at 1 + clip
+    assert bad["policy_loss"].item() == pytest.approx(1.5)     # a bad action's loss is not
+    # the value moved 0.5 from its rollout value: clipped to 0.2, (0.2 - 1)^2 > (0.5 - 1)^2 wins
+    assert good["value_loss"].item() == pytest.approx(0.5 * 0.64)
+    assert good["approx_kl"].item() == pytest.approx(0.5 - math.log(1.5), abs=1e-6)
+    assert good["clipfrac"].item() == 1.0
+    inside = ppo.ppo_losses(torch.tensor([0.0]), torch.tensor([0.0]), torch.tensor([1.0]), torch.tensor([0.1]),
+                            torch.tensor([0.0]), target, clip)
+    assert inside["policy_loss"].item() == -1.0 and inside["approx_kl"].item() == 0.0
+    assert inside["value_loss"].item() == pytest.approx(0.5 * 0.81)
+
+
+def test_advantage_normalisation():
+    adv = ppo.normalize_advantages(torch.tensor([1.0, 2.0, 3.0, 6.0]))
+    assert adv.mean().item() == pytest.approx(0.0, abs=1e-6) and adv.std().item() == pytest.approx(1.0, abs=1e-5)
+
+
+def test_kl_rule_and_annealed_ceiling():
+    target = 0.002
+    assert ppo.kl_adapted_lr(1e-3, 5 * target, target, 1.0) == pytest.approx(1e-3 / 1.5)     # above the band
+    assert ppo.kl_adapted_lr(1e-3, 0.1 * target, target, 1.0) == pytest.approx(1.5e-3)       # below it
+    assert ppo.kl_adapted_lr(1e-3, target, target, 1.0) == 1e-3                                # inside it
+    assert ppo.kl_adapted_lr(1e-3, 0.1 * target, target, 1.2e-3) == 1.2e-3                    # the ceiling
+    assert ppo.kl_adapted_lr(1e-6, 5 * target, target, 1.0) == 1e-6                           # the floor
+    assert ppo.kl_adapted_lr(0.0, 0.0, target, 0.0) == 0.0                                      # lr 0 stays 0
+    args = ppo.Args(minutes=10, steps=4000)
+    assert ppo.budget_used({"seconds": 300.0, "env_steps": 1000}, args) == 0.5                 # minutes lead
+    assert ppo.budget_used({"seconds": 60.0, "env_steps": 3000}, args) == 0.75                 # steps lead
+    assert ppo.budget_used({"seconds": 1e9, "env_steps": 3000}, ppo.Args(minutes=0, steps=4000)) == 0.75
+    assert ppo.lr_ceiling(1e-3, 0.25) == pytest.approx(7.5e-4) and ppo.lr_ceiling(1e-3, 1.5) == pytest.approx(2e-5)
+
+
+def test_each_iteration_line_shows_the_time_left():
+    """The left-time estimate is the mean rate so far applied to the budget not yet used."""
+    assert ppo.seconds_left({"seconds": 30.0, "env_steps": 1000}, ppo.Args(steps=4000, minutes=0)) == pytest.approx(90.0)
+    assert ppo.seconds_left({"seconds": 60.0, "env_steps": 10}, ppo.Args(steps=10 ** 6, minutes=2)) == pytest.approx(60.0)
+
+
+def test_value_normaliser_equals_the_pooled_statistics():
+    norm, rng = ppo.ValueNorm(), np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, n) for n in (64, 7, 300)]
+    for c in chunks:
+        norm.update(torch.tensor(c))
+    pooled = np.concatenate(chunks)
+    assert norm.mean.item() == pytest.approx(pooled.mean(), rel=1e-4)
+    assert norm.var.item() == pytest.approx(pooled.var(), rel=1e-4)
+    x = torch.tensor([1.0, 5.0])
+    assert torch.allclose(norm.denormalize(norm.normalize(x)), x, atol=1e-5)
+
+
+def test_bias_parameters_have_their_own_learning_rate():
+    e = envlib.Env("spread_bread", "artimano", num_envs=1)
+    args = ppo.Args(bias_lr_scale=10.0, lr=1e-4)
+    policy, _, optimizer = ppo.make_learner(args, e)
+    bias_group, rest = optimizer.param_groups[1], optimizer.param_groups[0]
+    assert {id(p) for p in bias_group["params"]} == {id(p) for p in policy.bias.parameters()}
+    assert len(rest["params"]) + len(bias_group["params"]) == len(list(policy.parameters()))
+    ppo.set_lr(optimizer, {}, 3e-4)
+    assert rest["lr"] == 3e-4 and bias_group["lr"] == pytest.approx(3e-3)
+    mlp_opt = ppo.make_learner(dataclasses.replace(args, policy="mlp"), e)[2]
+    assert len(mlp_opt.param_groups) == 1
+
+
+# ---- rollout and bootstrap ----
+
+class _TruncatingEnv:
+    """A stand-in env of 3 envs and 2-feature 'flat' observations: env 0 is truncated at step 1
+    and env 2 at steps 1 and 2 (their final observations differ from the reset ones), env 1
+    terminates at step 2. Rewards are 1 + step."""
+    truncated = torch.tensor([[False, False, False], [True, False, True], [False, False, True]])
+    terminated = torch.tensor([[False, False, False], [False, False, False], [False, True, False]])
+
+    def __init__(self):
+        self.s = 0
+
+    def step(self, actions):
+        s, self.s = self.s, self.s + 1
+        obs = {"flat": torch.full((3, 2), float(s + 1))}
+        info = {"final_obs": {"flat": torch.arange(6.0).view(3, 2) + 10 * (s + 1)}}
+        return obs, torch.full((3,), 1.0 + s), self.terminated[s], self.truncated[s], info
+
+
+def test_rollout_bootstraps_each_truncated_env_on_the_value_of_its_own_final_observation():
+    """collect_rollout values all final observations in one forward at the end of the rollout:
+    each truncated row gets gamma * V(its final observation), every other row its env reward."""
+    torch.manual_seed(0)
+    gamma, env = 0.5, _TruncatingEnv()
+    policy, value_norm = pg.MLPPolicy(2, 1), ppo.ValueNorm()
+    value_norm.update(torch.tensor([3.0, -1.0, 5.0]))                   # denormalising is not the identity
+    obs = {"flat": torch.zeros(3, 2)}
+    rollout = ppo.Rollout(obs, 3, 1, torch.device("cpu"))
+    ppo.collect_rollout(env, policy, value_norm, obs, rollout, gamma, {"length": [], "success": []})
+    expected = torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3])
+    with torch.no_grad():
+        for s, e in env.truncated.nonzero().tolist():
+            final = torch.arange(6.0).view(3, 2)[e:e + 1] + 10 * (s + 1)
+            expected[s, e] += gamma * value_norm.denormalize(policy({"flat": final})[2])[0]
+    torch.testing.assert_close(rollout.reward, expected)
+    assert torch.equal(rollout.env_reward, torch.tensor([[1.0] * 3, [2.0] * 3, [3.0] * 3]))
+    assert torch.equal(rollout.done, (env.truncated | env.terminated).float())
+
+
+# ---- two gloo ranks ----
+
+def _synthetic_rollout(env, S, seed):
+    """A rollout of S steps of env's batch with random observations, actions and rewards."""
+    g = torch.Generator().manual_seed(seed)
+    obs = env.reset()
+    rollout = ppo.Rollout(obs, S, env.num_actions, torch.device("cpu"))
+    for k, v in rollout.obs.items():
+        v.copy_(torch.rand(v.shape, generator=g) < 0.1 if v.dtype == torch.bool else torch.randn(v.shape, generator=g))
+    for t in (rollout.action, rollout.reward, rollout.value, rollout.logp):
+        t.copy_(torch.randn(t.shape, generator=g))
+    rollout.action.mul_(0.05)
+    rollout.done.copy_((torch.rand(rollout.done.shape, generator=g) < 0.05).float())
+    return rollout
+
+
+def _rows(rollout, rows):
+    """The envs `rows` of a rollout (a rank's share)."""
+    part = ppo.Rollout({k: v[0, rows] for k, v in rollout.obs.items()}, rollout.action.shape[0],
+                       rollout.action.shape[-1], torch.device("cpu"))
+    for name in ("action", "logp", "value", "reward", "env_reward", "done"):
+        getattr(part, name).copy_(getattr(rollout, name)[:, rows])
+    for k, v in part.obs.items():
+        v.copy_(rollout.obs[k][:, rows])
+    return part
+
+
+def _updates(rows, envs, S, iterations, out):
+    """PhysGraph updates on rows of one synthetic rollout (each rank its share); saves the result."""
+    torch.set_num_threads(1)
+    env = envlib.Env("spread_bread", "artimano", num_envs=envs, seed=0)
+    rollout = _rows(_synthetic_rollout(env, S, seed=3), rows)
+    n = rollout.reward.numel()
+    args = ppo.Args(minibatch=n, epochs=2, steps=10 ** 6, minutes=0, precision="fp32")  # fp32: pooling to float tolerance
+    torch.manual_seed(0)
+    policy, value_norm, optimizer = ppo.make_learner(args, env)
+    state = ppo.fresh_state(args)
+    policy.update_normalizer(rollout.flat(), ppo.all_sum_)
+    with torch.no_grad():  # the rollout as this policy would have collected it
+        mean, log_std, value = policy(rollout.flat())
+        rollout.action.copy_((mean + log_std.exp() * rollout.action.flatten(0, 1) / 0.05).view_as(rollout.action))
+        rollout.logp.copy_(ppo.gaussian_log_prob(mean, log_std, rollout.action.flatten(0, 1)).view_as(rollout.logp))
+        rollout.value.copy_(value.view_as(rollout.value))
+    for _ in range(iterations):
+        advantages, returns = ppo.compute_gae(rollout.reward, value_norm.denormalize(rollout.value), rollout.done,
+                                              torch.zeros(rollout.reward.shape[1]), args.gamma, args.gae_lambda)
+        ppo.ppo_update(policy, optimizer, value_norm, rollout, advantages, returns, args, state)
+    torch.save({"policy": policy.state_dict(), "value_norm": value_norm.state_dict(), "lr": state["lr"]}, out)
+
+
+def _rank_main(rank, world, port, envs, S, iterations, folder):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))
+    torch.distributed.init_process_group("gloo")
+    share = envs // world
+    _updates(slice(rank * share, (rank + 1) * share), envs, S, iterations, os.path.join(folder, f"rank{rank}.pt"))
+    torch.distributed.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_two_gloo_ranks_update_as_one_process_on_the_pooled_data(tmp_path):
+    """One update from a rollout split across 2 ranks (gloo, CPU) gives the parameters and
+    normaliser statistics of one process on all of it, to float tolerance; after three updates
+    the two ranks hold identical parameters."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    envs, S = 8, 4
+    _updates(slice(None), envs, S, 1, str(tmp_path / "single.pt"))
+    torch.multiprocessing.spawn(_rank_main, args=(2, port, envs, S, 1, str(tmp_path)), nprocs=2)
+    single, ranks = torch.load(tmp_path / "single.pt"), [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
+    for key in ("policy", "value_norm"):
+        for name, value in single[key].items():
+            if value.is_floating_point():
+                assert torch.allclose(ranks[0][key][name].to(value.dtype), value, atol=2e-5, rtol=1e-4), name
+    assert ranks[0]["lr"] == single["lr"]
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    torch.multiprocessing.spawn(_rank_main, args=(2, port, envs, S, 3, str(tmp_path)), nprocs=2)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
+    for name, value in ranks[0]["policy"].items():
+        assert torch.equal(value, ranks[1]["policy"][name]), name
+
+
+# ---- training runs ----
+
+@pytest.mark.slow
+def test_two_iterations_write_csv_and_checkpoint(tiny_run):
+    with open(os.path.join(tiny_run, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [32, 64]
+    assert all(float(r["steps_per_s"]) > 0 for r in rows)
+    ckpt = torch.load(os.path.join(tiny_run, "checkpoint.pt"), weights_only=False)
+    assert ckpt["state"]["env_steps"] == 64 and ckpt["state"]["iteration"] == 2 and ckpt["state"]["seconds"] > 0
+    assert {"policy", "value_norm", "optimizer", "rng", "args", "meta"} <= set(ckpt)
+    assert "flat_norm.mean" in ckpt["policy"] and ckpt["policy"]["flat_norm.count"] > 0  # normaliser saved
+    assert not any(f.endswith(".tmp") for f in os.listdir(tiny_run))  # written atomically
+
+
+@pytest.mark.parametrize("policy", ppo.POLICIES)
+def test_every_policy_trains_on_release_tokens_its_first_ratios_are_one_and_the_layout_is_checked(tmp_path, policy, capfd):
+    """One 3-iteration run per policy on the `release` layout (the MLP on the same features
+    flattened). The update sees the observation statistics its rollout was collected under: before
+    its first gradient step the new and old log-probabilities agree to float precision (with std
+    0.05 the old bug, statistics updated in between, gave ratios off by far more). The layout is
+    kept in the checkpoint, --eval reads it, and a checkpoint of one layout is refused for the
+    other in one line."""
+    out = str(tmp_path / policy)
+    assert ppo.main(TINY + ["--policy", policy, "--tokens", "release", "--steps", "96", "--no-eval", "--out", out]) == 0
+    with open(os.path.join(out, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3 and all(float(r["first_ratio_dev"]) < 1e-4 for r in rows)
+    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+    assert ckpt["args"]["tokens"] == "release" and ckpt["meta"]["tokens"] == "release"
+    policy_net, saved, env = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    assert saved.tokens == "release" and env.tokens == "release"
+    mean, log_std, value = policy_net(env.reset())
+    assert mean.shape == (1, env.num_actions) and torch.isfinite(mean).all() and torch.isfinite(value).all()
+    if policy == "mlp":
+        assert env.flat_dim == envlib.Env("spread_bread", num_envs=1, tokens="current").flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
+    capfd.readouterr()
+    assert ppo.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
+    assert "is for tokens 'release', not 'current'" in capfd.readouterr().err
+
+
+def test_layers_and_prior_scale_reach_the_policy_and_its_checkpoint(tmp_path):
+    """--layers sets the transformer depth, --prior-scale multiplies the four initial priors;
+    both are kept in the run's args, so --eval rebuilds the same model."""
+    e = envlib.Env("spread_bread", num_envs=1)
+    torch.manual_seed(0)
+    policy = ppo.make_policy("physgraph", e, "cpu", layers=3, prior_scale=0.1)
+    assert len(policy.blocks) == 3 and len(ppo.make_policy("physgraph", e, "cpu").blocks) == 2
+    b = policy.bias
+    assert b.alpha_serial.item() == pytest.approx(0.3) and b.alpha_synergy.item() == pytest.approx(0.3)
+    assert torch.allclose(b.geometric_weight, torch.full_like(b.geometric_weight, 0.1))
+    torch.manual_seed(0)
+    tenth = ppo.make_policy("physgraph", e, "cpu", prior_scale=0.1).bias.edge_table
+    torch.manual_seed(0)
+    full = ppo.make_policy("physgraph", e, "cpu").bias.edge_table             # the same noise, the prior 2.0
+    expected = torch.zeros_like(full)
+    expected[:, pg.EDGE_CONTACT] = 2.0 - 0.2
+    torch.testing.assert_close(full - tenth, expected)
+    out = str(tmp_path / "run")
+    assert ppo.main(TINY + ["--policy", "physgraph", "--layers", "3", "--prior-scale", "0.1", "--steps", "32",
+                            "--no-eval", "--out", out]) == 0
+    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    assert (saved.layers, saved.prior_scale, len(reloaded.blocks)) == (3, 0.1, 3)
+    assert reloaded.cfg.contact_edges and not saved.no_contact_bias
+
+
+def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
+    """--no-contact-bias (the ablation of the contact edge): the policy's output is the same
+    whatever obs['contact'] says, and equal to the full policy's with no contacts; the other bias
+    inputs still act; the flag is kept in the run's args, so --eval rebuilds the same model."""
+    e = envlib.Env("spread_bread", num_envs=4, seed=0)
+    torch.manual_seed(0)
+    full = ppo.make_policy("physgraph", e, "cpu").eval()
+    torch.manual_seed(0)
+    ablated = ppo.make_policy("physgraph", e, "cpu", contact_bias=False).eval()
+    N, obs = full.graph.num_nodes, e.reset()
+    contacts = {**obs, "contact": torch.rand(4, N, N) < 0.3}
+    none = {**obs, "contact": torch.zeros(4, N, N, dtype=torch.bool)}
+    with torch.no_grad():
+        torch.testing.assert_close(ablated(contacts)[0], ablated(none)[0], rtol=0, atol=0)
+        torch.testing.assert_close(ablated(contacts)[0], full(none)[0], rtol=0, atol=0)
+        assert not torch.equal(full(contacts)[0], full(none)[0])                      # the full one reads them
+        moved = {**none, "pos": none["pos"] + 0.05 * torch.randn(none["pos"].shape)}
+        assert not torch.equal(ablated(moved)[0], ablated(none)[0])                   # positions still act
+    out = str(tmp_path / "run")
+    assert ppo.main(TINY + ["--policy", "physgraph", "--no-contact-bias", "--steps", "32", "--no-eval",
+                            "--out", out]) == 0
+    reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
+    assert saved.no_contact_bias and not reloaded.cfg.contact_edges
+
+
+@pytest.mark.slow
+def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capfd):
+    out = str(tmp_path / "from_file")
+    assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--out", out]) == 0
+    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+    assert ckpt["meta"]["task"] == reference_file and ckpt["meta"]["node_names"][-2:] == ["spoon", "bread"]
+    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
+
+
+def test_run_folder_is_named_by_the_run_and_never_written_over(tmp_path, monkeypatch, capsys):
+    """runs/<task>_<hand>_<policy>_s<seed>: another seed trains beside the first; the same run
+    again is refused in one line naming --resume and --out, exit 2, nothing touched; --overwrite
+    replaces it on purpose."""
+    monkeypatch.chdir(tmp_path)
+    argv = TINY + ["--steps", "32", "--no-eval"]
+    assert ppo.main(argv) == 0 and ppo.main(argv + ["--seed", "1"]) == 0
+    first, second = tmp_path / "runs" / "spread_bread_artimano_mlp_s0", tmp_path / "runs" / "spread_bread_artimano_mlp_s1"
+    assert (first / "checkpoint.pt").is_file() and (second / "checkpoint.pt").is_file()
+    before = {f: (first / f).read_bytes() for f in ("checkpoint.pt", "progress.csv")}
+    capsys.readouterr()
+    assert ppo.main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and f"--resume {os.path.join('runs', first.name)}" in err and "--out" in err
+    assert {f: (first / f).read_bytes() for f in before} == before            # nothing touched
+    assert ppo.main(argv + ["--overwrite", "--steps", "64"]) == 0
+    assert torch.load(first / "checkpoint.pt", weights_only=False)["state"]["env_steps"] == 64
+
+
+# ---- checkpoints and resume ----
+
+@pytest.mark.slow
+def test_checkpoint_round_trip_gives_the_same_policy(tiny_run):
+    args, _ = ppo.parse_args(["--eval", os.path.join(tiny_run, "checkpoint.pt")])
+    policy, saved, env = evaltool.load_for_eval(args.eval, args)
+    again, _, _ = evaltool.load_for_eval(args.eval, args)
+    obs = env.reset()
+    for a, b in zip(policy(obs), again(obs)):
+        assert torch.equal(a, b)
+    ckpt = torch.load(args.eval, weights_only=False)
+    assert torch.equal(policy.flat_norm.mean, ckpt["policy"]["flat_norm.mean"])
+
+
+@pytest.mark.parametrize("policy", ["physgraph", "mlp"])
+def test_resume_with_no_steps_left_restores_every_state_exactly(policy, tmp_path):
+    out = str(tmp_path / "run")
+    args = TINY + ["--policy", policy, "--steps", "64", "--no-eval", "--out", out, "--checkpoint-every", "5"]
+    assert ppo.main(args) == 0
+    saved = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+    result = ppo.train(ppo.Args(**{**saved["args"], "resume": out, "steps": 64}))
+    again = torch.load(result["checkpoint"], weights_only=False)
+    for key in ("policy", "value_norm"):
+        assert saved[key].keys() == again[key].keys()
+        assert all(torch.equal(saved[key][k], again[key][k]) for k in saved[key])
+    assert len(saved["optimizer"]["state"]) == len(again["optimizer"]["state"]) > 0
+    for a, b in zip(saved["optimizer"]["state"].values(), again["optimizer"]["state"].values()):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert saved["optimizer"]["param_groups"] == again["optimizer"]["param_groups"]
+    assert torch.equal(saved["rng"]["torch"], again["rng"]["torch"])
+    assert all(saved["rng"][k] == again["rng"][k] for k in ("env", "env_start", "env_frame0"))
+    assert saved["state"] == again["state"] == result["state"]
+    # the in-memory policy is the one reloaded from the checkpoint (eval uses the reloaded one)
+    eval_args, _ = ppo.parse_args(["--eval", result["checkpoint"]])
+    reloaded, _, env = evaltool.load_for_eval(eval_args.eval, eval_args)
+    obs = env.reset()
+    for a, b in zip(result["policy"].eval()(obs), reloaded(obs)):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.slow
+def test_resume_continues_the_count_budget_and_csv(tiny_run, tmp_path):
+    """A resumed run goes on counting steps and seconds, and logs each iteration once: the rows
+    written after its checkpoint (a run killed between checkpoints) are dropped and made again."""
+    run = str(tmp_path / "copy")
+    shutil.copytree(tiny_run, run)
+    first = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
+    with open(os.path.join(run, "progress.csv"), "a", newline="") as f:   # an iteration lost with a kill
+        csv.DictWriter(f, ppo.COLUMNS).writerow({**{c: 0 for c in ppo.COLUMNS}, "iteration": 3, "env_steps": 96,
+                                                 "seconds": -3})
+    assert ppo.main(["--resume", run, "--steps", "96", "--no-eval"]) == 0
+    state = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)["state"]
+    assert state["env_steps"] == 96 and state["iteration"] == 3 and state["seconds"] > first["seconds"]
+    with open(os.path.join(run, "progress.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [32, 64, 96] and float(rows[2]["seconds"]) > 0   # made again
+    assert float(rows[-1]["seconds"]) == pytest.approx(state["seconds"])   # minutes counted over the whole run
+
+
+def test_ctrl_c_writes_the_checkpoint_and_resume_continues(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the middle of training (here: in the third rollout) writes the checkpoint of the
+    iterations that finished; --resume goes on from it to the budget."""
+    out = str(tmp_path / "run")
+    calls = {"n": 0}
+    real = ppo.collect_rollout
+
+    def interrupted_in_the_third(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+    monkeypatch.setattr(ppo, "collect_rollout", interrupted_in_the_third)
+    args = ppo.parse_args(TINY + ["--steps", "128", "--checkpoint-every", "10", "--no-eval", "--out", out])[0]
+    assert ppo.train(args)["checkpoint"] is None
+    assert "interrupted: checkpoint written" in capsys.readouterr().out
+    assert torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["state"]["iteration"] == 2
+    monkeypatch.setattr(ppo, "collect_rollout", real)
+    assert ppo.main(["--resume", out]) == 0
+    with open(os.path.join(out, "progress.csv")) as f:
+        assert [int(r["iteration"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
+
+
+@pytest.mark.slow
+def test_checkpoint_for_another_policy_graph_or_hand_is_refused(tiny_run, tmp_path, capfd):
+    """A checkpoint of another policy or node structure (--eval) or of another hand (--resume):
+    exit code 2 and one line naming what differs, not a shape mismatch traceback."""
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
+    err = capfd.readouterr().err.strip()
+    assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
+    ckpt = torch.load(path, weights_only=False)
+    other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
+    torch.save(other_graph, tmp_path / "graph.pt")
+    assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
+    assert "has another node structure (hand links, token or action sizes) than task spread_bread" in capfd.readouterr().err
+    run = tmp_path / "other_task"
+    run.mkdir()
+    torch.save(dict(ckpt, meta={**ckpt["meta"], "hand": "shadow"}), run / "checkpoint.pt")
+    assert ppo.main(["--resume", str(run)]) == 2
+    assert "is for hand 'shadow', not 'artimano'" in capfd.readouterr().err
+
+
+# ---- command line and bad input ----
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in
+                                     ("env", "params", "policy", "train", "bias", "all", "table")]
+                         + [["-m", "tools.report"], ["-m", "tools.rollout"]])
+def test_help_prints_and_exits_0(command):
+    """--help of ppo.py, bench.py and each bench.py subcommand: its usage on stdout, exit 0."""
+    done = subprocess.run([sys.executable, *command, "--help"], cwd=os.path.dirname(os.path.abspath(__file__)),
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith("usage:") and not done.stderr, done.stderr
+
+
+def test_command_line_exit_code():
+    result = subprocess.run([sys.executable, "ppo.py", "--task", "nope"], capture_output=True, text=True,
+                            cwd=os.path.dirname(os.path.abspath(ppo.__file__)))
+    assert result.returncode == 2 and "valid tasks" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "juggle"], "unknown task 'juggle'; valid tasks: brush_whiteboard,"),
+    (["--task", "/nonexistent/ref.npz"], "reference file not found: /nonexistent/ref.npz"),
+    (["--hand", "robotiq"], "argument --hand: invalid choice: 'robotiq' (choose from 'artimano',"),
+    (["--policy", "lstm"], "argument --policy: invalid choice: 'lstm' (choose from 'physgraph', 'nobias', 'mlp')"),
+    (["--precision", "fp16"], "argument --precision: invalid choice: 'fp16' (choose from 'auto', 'bf16', 'fp32')"),
+    (["--eval", "/nonexistent/checkpoint.pt"], "checkpoint not found: /nonexistent/checkpoint.pt"),
+    (["--envs", "many"], "argument --envs: invalid int value: 'many'"),
+    (["--bogus"], "unrecognized arguments: --bogus"),
+    (["--steps", "0", "--minutes", "0"], "--steps and --minutes are both 0"),
+    (["--envs", "4", "--horizon", "8", "--minibatch", "64"], "--minibatch must be at most --envs x --horizon = 32"),
+    (["--lr", "0.01"], "--lr must be at most --lr-max = 0.001; got 0.01"),
+    (["--device", "cuda", "--precision", "bf16"], "--precision bf16 is PhysGraph's CPU autocast path"),
+])
+def test_bad_input_exits_2_with_one_line(argv, message, capfd):
+    assert ppo.main(argv) == 2
+    err = capfd.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+NUMERIC_FLAGS = {f.name: f.metadata["range"] for f in dataclasses.fields(ppo.Args) if f.metadata["range"][0] is not None}
+
+
+@pytest.mark.parametrize("flag", sorted(NUMERIC_FLAGS))
+def test_every_numeric_flag_out_of_range_exits_2_and_writes_nothing(flag, tmp_path, capsys):
+    low, high = NUMERIC_FLAGS[flag]
+    bad = high * 2 + 1 if high is not None and flag != "minutes" else low - 1
+    if flag == "log_std_init":
+        bad = high + 1
+    value = str(int(bad)) if isinstance(getattr(ppo.Args, flag), int) else str(float(bad))
+    out = tmp_path / "run"
+    option = "--" + flag.replace("_", "-")
+    assert ppo.main([option, value, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: argument {option}: must be") and len(err.splitlines()) == 1
+    assert not out.exists()
+    assert ppo.main([option, "nan" if value.count(".") else "1.5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    expected = f"argument {option}: must be" if value.count(".") else "invalid int value: '1.5'"
+    assert expected in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_readme_flag_table_lists_every_flag_with_its_default():
+    """The README's command-line table and Args (the one description of each flag) agree."""
+    readme = open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "docs", "training.md")).read()
+    rows = {}
+    for line in readme.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| `--") and len(cells) >= 3:
+            names = [n.strip(" `").split(" ")[0] for n in cells[0].split(",")]
+            defaults = [d.strip(" `") for d in cells[1].split(",")] if cells[1] else [""] * len(names)
+            rows.update(zip(names, defaults if len(defaults) == len(names) else [cells[1]] * len(names)))
+    for f in dataclasses.fields(ppo.Args):
+        name = "--" + f.name.replace("_", "-")
+        assert name in rows, f"{name} is missing from the README's flag table"
+        if isinstance(f.default, bool) or f.default == "":
+            continue
+        assert type(f.default)(rows[name]) == f.default, f"README gives {name} the default {rows[name]}, Args {f.default}"
+
+
+def test_task_listing_names_tools_objects_and_zero_shot_pairs(capsys):
+    assert ppo.main(["--list-tasks"]) == 0
+    out = capsys.readouterr().out
+    for name in ("cut_bread", "scoop_bowl", "pour_mug", "brush_whiteboard", "shear_paper", "spread_bread",
+                 "cut_apple", "shear_card", "pour_cup"):
+        task = tasks.get(name)
+        row = next(line for line in out.splitlines() if line.startswith(name + " "))
+        assert task.tool_name in row and task.object_name in row and f"{task.duration:.1f}s" in row
+    pairs = {n: tasks.get(n).zero_shot_of for n in tasks.names() if tasks.get(n).zero_shot_of}
+    assert pairs == {"cut_apple": "cut_bread", "shear_card": "shear_paper", "pour_cup": "pour_mug"}
+
+
+# ---- precision flags ----
+
+def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capfd):
+    """--precision sets PhysGraph's autocast; the checkpoint's evaluation runs in the run's precision;
+    a checkpoint of an older version is refused in one line."""
+    for precision in ("bf16", "fp32"):
+        out = str(tmp_path / precision)
+        assert ppo.main(TINY + ["--policy", "nobias", "--precision", precision, "--steps", "32", "--no-eval",
+                                "--out", out]) == 0
+        args, _ = ppo.parse_args(["--eval", os.path.join(out, "checkpoint.pt")])
+        policy, saved, env = evaltool.load_for_eval(args.eval, args)
+        assert saved.precision == precision and policy.cfg.bf16 == (precision == "bf16")
+        assert ppo.make_learner(saved, env)[0].cfg.bf16 == (precision == "bf16")   # what training builds
+    # a checkpoint of an older version (no provenance, no token layout) is refused in one line
+    path = os.path.join(out, "checkpoint.pt")
+    ckpt = torch.load(path, weights_only=False)
+    del ckpt["provenance"], ckpt["args"]["tokens"]
+    torch.save(ckpt, path)
+    capfd.readouterr()
+    assert ppo.main(["--eval", path]) == 2
+    err = capfd.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "older ones are not read" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("native", [False, True])
+def test_precision_auto_follows_the_hardware_and_an_explicit_flag_wins(tmp_path, monkeypatch, native):
+    """auto is bf16 where torch reports AVX512-BF16 or AMX, else fp32 (also on CUDA: the bf16 path is CPU
+    autocast); the run's first
+    line, its checkpoint and its evaluation.json say which ran and why; --precision X still wins."""
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert ppo.Args().precision == "auto" and ppo.resolve_precision("auto")[0] == ("bf16" if native else "fp32")
+    assert ppo.resolve_precision("auto", "cuda")[0] == "fp32"
+    for flag, want in (("auto", "bf16" if native else "fp32"), ("fp32", "fp32"), ("bf16", "bf16")):
+        out = str(tmp_path / flag)
+        printed = io.StringIO()
+        evaluated = flag == "auto"   # the evaluation's provenance once: it is the run's (prov passed through)
+        with contextlib.redirect_stdout(printed):
+            assert ppo.main(TINY + ["--policy", "nobias", "--precision", flag, "--steps", "32", "--eval-episodes",
+                                    "1", "--no-report", "--out", out] + ([] if evaluated else ["--no-eval"])) == 0
+        first = printed.getvalue().splitlines()[0]
+        why = ("runs bf16 natively" if native else "has no native bf16") if flag == "auto" else f"--precision {flag}"
+        assert f"precision {want} (" in first and why in first, first
+        ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+        evaluation = json.loads(open(os.path.join(out, "evaluation.json")).read()) if evaluated else None
+        for prov in (ckpt["provenance"], *([evaluation["provenance"]] if evaluated else [])):
+            assert prov["precision"] == want and why in prov["precision_why"] and prov["native_bf16"] == native
+            assert prov["torch"] == torch.__version__ and prov["mujoco"] == mujoco.__version__
+            assert prov["numpy"] == np.__version__ and prov["cpu"] and prov["commit"]
+        assert ckpt["args"]["precision"] == want          # what ran, not 'auto'
+        assert evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())[0].cfg.bf16 == (want == "bf16")
+        if evaluated:
+            assert ppo.provenance_line(evaluation["provenance"]) in open(os.path.join(out, "evaluation.md")).read()
+
+
+# ---- the import graph and function lengths ----
+
+def _project_imports():
+    """{unit: set of units it imports}, read with ast from every .py file, imports inside functions
+    included. Units: env, physgraph, ppo, bench, and every module of tasks/, hands/ and tools/
+    (a package's __init__.py is the unit named by the package: `tasks`)."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    packages = ("tasks", "hands", "tools")
+    submodules = {f"{p}.{f[:-3]}" for p in packages for f in os.listdir(os.path.join(root, p))
+                  if f.endswith(".py") and f != "__init__.py"}
+
+    def unit(module):
+        top, _, rest = module.partition(".")
+        if top in packages:
+            return f"{top}.{rest.split('.')[0]}" if f"{top}.{rest.split('.')[0]}" in submodules else top
+        return top if top in ("env", "physgraph", "ppo", "bench") else None
+    graph = {}
+    for folder in ("", "tasks", "hands", "tools"):
+        for name in sorted(os.listdir(os.path.join(root, folder))):
+            if not name.endswith(".py") or name.startswith("test_"):
+                continue
+            module = ".".join(filter(None, [folder, name[:-3]])).replace(".__init__", "")
+            me = module
+            deps = graph.setdefault(me, set())
+            for node in ast.walk(ast.parse(open(os.path.join(root, folder, name)).read())):
+                if isinstance(node, ast.Import):
+                    found = [unit(a.name) for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    found = [unit(node.module)] + ([unit(f"{node.module}.{a.name}") for a in node.names]
+                                                   if node.module in packages else [])
+                else:
+                    continue
+                deps.update(d for d in found if d and d != me)
+    return graph
+
+
+def test_the_three_modules_import_no_tooling_and_no_import_forms_a_cycle():
+    """physgraph.py, env.py and ppo.py import nothing from bench.py or tools/; physgraph.py imports no
+    other project file; and the project's imports form no cycle (DESIGN: dependencies run one way)."""
+    graph = _project_imports()
+    for core in ("physgraph", "env", "ppo"):
+        assert not {d for d in graph[core] if d == "bench" or d.startswith("tools")}, (core, graph[core])
+    assert graph["physgraph"] == set()
+    tooling = {u for u in graph if u.startswith("tools") or u == "bench"}
+    for u in set(graph) - tooling:
+        assert not graph[u] & tooling, (u, graph[u] & tooling)
+    state = {}
+
+    def visit(u, path):
+        state[u] = "open"
+        for d in graph.get(u, ()):
+            assert state.get(d) != "open", f"import cycle: {' -> '.join(path + [u, d])}"
+            if d not in state:
+                visit(d, path + [u])
+        state[u] = "done"
+    for u in graph:
+        if u not in state:
+            visit(u, [])
+
+
+def test_no_function_of_the_three_modules_is_over_60_lines():
+    """physgraph.py, env.py and ppo.py read top to bottom: every function and method fits a screen."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    for name in ("physgraph.py", "env.py", "ppo.py"):
+        for node in ast.walk(ast.parse(open(os.path.join(root, name)).read())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                assert node.end_lineno - node.lineno + 1 <= 60, f"{name}: {node.name} is {node.end_lineno - node.lineno + 1} lines"
+
+
+# ---- training beats its controls ----
+
+@pytest.mark.slow
+def test_physgraph_training_beats_its_lr0_control_and_the_noisy_replay(tmp_path):
+    """The default PhysGraph policy, 16,384 env steps of PPO (about a minute) on cut_bread, whose
+    reference replay holds the knife but loses it under the training's action noise. Against a
+    control (the same run with learning rate 0; one epoch, since with lr 0 epochs change nothing)
+    and the noisy replay, over 32 random starts with sampled actions, the trained policy's SR and
+    episode return (the env's own reward, no bootstrapped values) are higher. Measured on the
+    clean reference: seed 0, 20,480 steps, evaluation seeds 1234 / 99: SR trained 0.72 / 0.72,
+    control 0.09 / 0.09, noisy replay 0.09 / 0.16, return 1999 against 528 (noisy replay); seed 1,
+    16,384 steps: SR 0.78 / 0.13 / 0.09, return 2256 / 501 / 578. Margins: SR 0.25, return 1.3x."""
+    common = ["--task", "cut_bread", "--reference", "clean", "--envs", "64", "--steps", "16384", "--minutes", "0",
+              "--no-eval"]
+    trained = ppo.train(ppo.parse_args(common + ["--out", str(tmp_path / "trained")])[0])
+    control = ppo.train(ppo.parse_args(common + ["--lr", "0", "--lr-max", "0", "--epochs", "1",
+                                                 "--out", str(tmp_path / "control")])[0])
+    assert trained["state"]["env_steps"] == control["state"]["env_steps"] == 16384
+    args = ppo.Args(task="cut_bread", reference="clean")
+    policy = trained["policy"].eval()
+    result = {name: evaltool.evaluate(p.eval(), args, episodes=32, random_start=True, sample=True)
+              for name, p in (("trained", policy), ("control", control["policy"]),
+                              ("noisy replay", evaltool.ReplayPolicy(policy.log_std)))}
+    for floor in ("control", "noisy replay"):
+        assert result["trained"]["success"] >= result[floor]["success"] + 0.25, result
+        assert result["trained"]["return"] >= 1.3 * result[floor]["return"], result
+    with open(tmp_path / "trained" / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 8 and all(float(r["first_ratio_dev"]) < 1e-4 for r in rows)
+
+
+# ==============================================================================================
+# The tooling: tools/ (evaluation, zero-shot, replay, drawing, table, stats, report, play) and bench.py
+# ==============================================================================================
+
+# ---- tools/evaluate.py: the evaluation table and the curve checks after training ----
+
+@pytest.mark.slow
+def test_eval_prints_the_table(tiny_run, capfd):
+    assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
+    out = capfd.readouterr().out
+    assert "| actions | start | SR |" in out
+    for row in ("| mlp, mean | frame 0 (perturbed) |", "| mlp, mean | random |", "| zero-action replay | frame 0 (perturbed) |",
+                "| zero-action replay | random |", "| mlp, sampled | random |", "| replay + the same noise | random |"):
+        assert row in out
+
+
+@pytest.mark.slow
+def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
+    """Training saves the weights at 1/4, 1/2, 3/4 of the budget; after training tools/evaluate.py
+    writes curve.csv (SR from perturbed frame 0 of each, and of the final checkpoint); the same run
+    without the checks writes the same progress.csv (but its clock) and weights. A resumed run drops
+    the snapshots its checkpoint does not hold; a folder trained again on purpose gets its own curve."""
+    runs = {}
+    for episodes in ("0", "2"):
+        out = str(tmp_path / f"curve{episodes}")
+        assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", episodes, "--no-report",
+                                "--out", out]) == 0
+        with open(os.path.join(out, "progress.csv")) as f:
+            rows = [{k: v for k, v in r.items() if k not in ("steps_per_s", "seconds")} for r in csv.DictReader(f)]
+        runs[episodes] = (rows, torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["policy"], out)
+    assert runs["0"][0] == runs["2"][0] and len(runs["0"][0]) == 3
+    assert all(torch.equal(runs["0"][1][k], runs["2"][1][k]) for k in runs["0"][1])
+    assert not os.path.exists(os.path.join(runs["0"][2], "curve.csv"))
+    assert not any(f.startswith("snapshot") for f in os.listdir(runs["0"][2]))
+    run = runs["2"][2]
+    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == [f"snapshot_{k}of4.pt" for k in (1, 2, 3)]
+    with open(os.path.join(run, "curve.csv")) as f:
+        curve = list(csv.DictReader(f))
+    # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
+    assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
+    assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
+    ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
+    ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
+    torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
+    assert ppo.main(["--resume", run, "--no-eval"]) == 0            # nothing left to train
+    assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == ["snapshot_1of4.pt"]
+    assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", "1", "--no-report", "--overwrite",
+                            "--out", run]) == 0
+    with open(os.path.join(run, "curve.csv")) as f:
+        assert [r["episodes"] for r in csv.DictReader(f)] == ["1"] * 4
+
+
+# curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
+# (`ppo.py --envs 4 --horizon 8 --minibatch 16 --epochs 1 --eval-episodes 2 --checkpoint-every 1 --policy nobias
+#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`)
+GOLDEN_CURVE_E_T = [0.4600997429372292, 0.45719545963620223, 0.4583331664311441, 0.4583331664311441]
+
+GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
+    ("mean", "policy", "frame0", 0.0, 0.4583331664311441, 0.4369594488551676),
+    ("mean", "policy", "random", 1.0, 0.2664214508768475, 0.1491587004096667),
+    ("mean", "replay", "frame0", 0.0, 0.46563769781041586, 0.4380040946144781),
+    ("mean", "replay", "random", 1.0, 0.2712650412488769, 0.1398920080979091),
+    ("sampled", "policy", "frame0", 0.0, 0.5696481715956032, 0.45436445318255475),
+    ("sampled", "policy", "random", 1.0, 0.3107483774293578, 0.164205818511927),
+    ("sampled", "replay", "frame0", 0.5, 0.6872678912258636, 0.45503881319958045),
+    ("sampled", "replay", "random", 1.0, 0.3114340886800884, 0.1559354000857805)]
+
+
+@pytest.mark.slow
+def test_the_evaluation_after_training_prints_what_the_in_loop_checks_printed(tmp_path):
+    """The evaluation moved out of the training loop into its own process (tools/evaluate.py, from
+    snapshot checkpoints): a fixed-seed run's curve.csv and evaluation.json are the numbers that the
+    in-loop checks wrote for the same run."""
+    out = str(tmp_path / "golden")
+    assert ppo.main(["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
+                     "--checkpoint-every", "1", "--policy", "nobias", "--task", "cut_bread", "--steps", "96",
+                     "--curve-episodes", "2", "--no-report", "--threads", "1", "--physics-threads", "1",
+                     "--out", out]) == 0
+    with open(os.path.join(out, "curve.csv")) as f:
+        assert [float(r["E_t"]) for r in csv.DictReader(f)] == GOLDEN_CURVE_E_T
+    rows = json.load(open(os.path.join(out, "evaluation.json")))["rows"]
+    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
+
+
+# ---- zero-shot evaluation ----
+
+@pytest.mark.parametrize("variant", ["cut_apple", "shear_card", "pour_cup"])
+def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
+    base = tasks.get(variant).zero_shot_of
+    metas = [ppo.run_meta(ppo.Args(task=n), envlib.Env(n, "artimano", num_envs=1)) for n in (base, variant)]
+    structure = [(m["node_names"][:-2], len(m["node_names"]), m["token_dim"], m["num_actions"], m["flat_dim"]) for m in metas]
+    assert structure[0] == structure[1]
+    assert tasks.get(base).tool_xml != tasks.get(variant).tool_xml  # another tool
+    # The same motion: the tool's speed over the reference follows the training task's.
+    times = np.arange(int(round(tasks.get(base).duration * tasks.FPS)) + 1) / tasks.FPS
+    speed = [np.linalg.norm(np.diff(tasks.get(n).motion(times)["tool_pose"][:, :3], axis=0), axis=1) for n in (base, variant)]
+    assert np.corrcoef(speed[0], speed[1])[0, 1] > 0.95
+
+
+@pytest.mark.slow
+def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    assert ppo.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
+    out = capfd.readouterr().out
+    assert "zero-shot: a policy trained on spread_bread, evaluated on scoop_bowl" in out
+    assert "| zero-action replay | frame 0 (perturbed) |" in out
+    # Without --task, the checkpoint's own task is used; with another hand's graph it is refused.
+    args, explicit = ppo.parse_args(["--eval", path])
+    ckpt = torch.load(path, weights_only=False)
+    env = envlib.Env("scoop_bowl", "artimano", num_envs=1)
+    with pytest.raises(ppo.UsageError, match="is for task 'spread_bread', not 'scoop_bowl'"):
+        ppo.check_compatible(ckpt, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path)
+    fewer_links = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][1:]})
+    with pytest.raises(ppo.UsageError, match=r"has another node structure \(hand links, token or action sizes\) than task scoop_bowl"):
+        ppo.check_compatible(fewer_links, ppo.Args(**{**ckpt["args"], "task": "scoop_bowl"}), env, path, other_task_ok=True)
+
+
+# ---- the replay tool: tools/replay.py ----
+
+@pytest.mark.slow
+def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
+    """`python -m tools.replay --checkpoint`: the policy's and the replay's frame-0 success and E_t are
+    those of ppo.evaluate on the same starts, on its own task and zero-shot on another; lengths are within
+    the episode, causes only for ended ones."""
+    path = os.path.join(tiny_run, "checkpoint.pt")
+    report = replay_tool.checkpoint_report(path, episodes=4)
+    policy, saved, env = evaltool.load_for_eval(path, ppo.Args(eval=path))
+    for who, pol in (("policy", policy), ("replay", evaltool.ReplayPolicy(policy.log_std))):
+        m = evaltool.evaluate(pol, saved, 4, random_start=False)
+        assert report[who]["success_frame0_perturbed"] == m["success"]
+        assert report[who]["E_t_cm"] == pytest.approx(m["E_t"], rel=1e-6)
+        assert 0 < report[who]["mean_length_s"] <= env.num_frames / tasks.FPS
+        assert sum(report[who]["failure_causes"].values()) >= round(4 * (1 - m["success"]))
+    assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
+    assert "success_frame0_perturbed" in capsys.readouterr().out
+    zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
+    _, scoop_args, _ = evaltool.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
+    scoop = evaltool.evaluate(evaltool.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
+    assert zero_shot["replay"]["E_t_cm"] == pytest.approx(scoop["E_t"], rel=1e-6)   # scoop_bowl's replay ...
+    assert abs(zero_shot["replay"]["E_t_cm"] - report["replay"]["E_t_cm"]) > 1e-3      # ... not spread_bread's
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main(["--checkpoint", os.path.join(tiny_run, "missing.pt")])
+    assert exit_.value.code == 2 and "checkpoint not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main([])
+    assert exit_.value.code == 2 and "give a TASK or --checkpoint" in capsys.readouterr().err
+
+
+# ---- drawing: tools/draw.py (SVG charts, PNG and APNG) ----
 
 SVG = "{http://www.w3.org/2000/svg}"
 
@@ -2335,6 +2262,77 @@ def test_nice_ticks_are_round_and_cover_the_range():
     assert draw.nice_ticks(3.0, 3.0)[0] < 3.0 < draw.nice_ticks(3.0, 3.0)[-1]   # an empty range is widened
     assert [draw.tick_label(v) for v in (0.25, 40, 12000, 1500)] == ["0.25", "40", "12k", "1.5k"]
 
+
+def _png_pixels(png):
+    """(h, w, 3) uint8 of a PNG as draw.png_bytes writes it (RGB, 'Up' filter on every row)."""
+    pos, idat = len(draw.PNG_SIGNATURE), b""
+    while pos < len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        data, pos = png[pos + 8:pos + 8 + length], pos + 12 + length
+        if kind == b"IHDR":
+            width, height = struct.unpack(">II", data[:8])
+        elif kind == b"IDAT":
+            idat += data
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + 3 * width)
+    assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
+    return (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).astype(np.uint8).reshape(height, width, 3)
+
+
+def _apng_frames(png):
+    """The frames (F, h, w, 3) a viewer shows for an APNG as draw.apng_bytes writes it: every
+    chunk's CRC and every sequence number checked, each frame's rectangle decoded and blended
+    (source for the first, alpha over the last for the others)."""
+    assert png.startswith(draw.PNG_SIGNATURE)
+    pos, chunks = len(draw.PNG_SIGNATURE), []
+    while pos < len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        data, crc = png[pos + 8:pos + 8 + length], struct.unpack(">I", png[pos + 8 + length:pos + 12 + length])[0]
+        assert crc == zlib.crc32(kind + data), kind
+        chunks.append((kind, data))
+        pos += 12 + length
+    width, height, depth, colour = struct.unpack(">IIBB", chunks[0][1][:10])
+    assert chunks[0][0] == b"IHDR" and (depth, colour) == (8, draw.PNG_COLOUR_RGBA) and chunks[-1][0] == b"IEND"
+    count, plays = struct.unpack(">II", chunks[1][1])
+    assert chunks[1][0] == b"acTL" and plays == 0
+    canvas, frames, sequence = np.zeros((height, width, 3), np.int64), [], 0
+    for kind, data in chunks[2:-1]:
+        if kind == b"fcTL":
+            seq, w, h, x, y, _, _, dispose, blend = struct.unpack(">IIIIIHHBB", data)
+            assert seq == sequence and dispose == 0 and blend == (len(frames) > 0)
+            sequence += 1
+            continue
+        if kind == b"fdAT":
+            assert struct.unpack(">I", data[:4])[0] == sequence
+            data, sequence = data[4:], sequence + 1
+        rows = np.frombuffer(zlib.decompress(data), np.uint8).reshape(h, 1 + 4 * w)
+        assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
+        rgba = (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).reshape(h, w, 4)
+        over = rgba[..., 3:] == 255
+        assert ((rgba[..., 3] == 255) | (rgba[..., 3] == 0)).all()
+        canvas[y:y + h, x:x + w] = np.where(over, rgba[..., :3], canvas[y:y + h, x:x + w])
+        frames.append(canvas.copy())
+    assert len(frames) == count
+    return np.stack(frames)
+
+
+@pytest.mark.parametrize("tolerance", [0, 8])
+def test_animated_png_plays_back_the_frames_it_was_given(tolerance):
+    """draw.apng_bytes: a valid APNG whose played frames equal the given ones (tolerance 0) or stay
+    within the tolerance of them (only changed rectangles stored), held frames included."""
+    rng = np.random.default_rng(0)
+    frames = np.repeat(rng.integers(0, 256, (1, 20, 30, 3)), 6, 0).astype(np.uint8)   # a still background
+    for i in range(1, 5):
+        frames[i, 4:9, 3 * i:3 * i + 6] = (250, 10, 10)                       # a square moving right
+        frames[i] = np.clip(frames[i].astype(int) + rng.integers(-3, 4, frames[i].shape), 0, 255)  # shading noise
+    png = draw.apng_bytes(frames, 80, tolerance)
+    played = _apng_frames(png)
+    assert played.shape == frames.shape
+    assert np.abs(played - frames).max() <= tolerance
+    if tolerance:                                                           # the noise is not redrawn: smaller
+        assert len(png) < 0.8 * len(draw.apng_bytes(frames, 80, 0))
+
+
+# ---- the table runner: bench.py table (the paper's Table I / II over seeds, resumable, with learning curves) ----
 
 def _table(tmp_path, *flags):
     """A TableConfig of one task (cut_bread) in tmp_path/table; more flags as `bench.py table` takes them."""
@@ -2499,6 +2497,7 @@ def test_table_time_left_from_finished_runs_of_each_policy():
     assert table_tool.estimate_seconds_left([], ["mlp"], jobs=2) is None
 
 
+@pytest.mark.slow
 def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
     """Two real ppo.py runs (nobias, mlp) at the tiny-run flags of the tests above, launched in
     parallel; every number of table.csv is its run's own evaluation.json, and a second call
@@ -2557,189 +2556,7 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
         assert line.endswith(f"| {beside[0] * 100:.0f} / {beside[1] * 100:.0f} | {beside[2]:.2f} / {beside[3]:.2f} |")
 
 
-# ==============================================================================================
-# report
-# ==============================================================================================
-import base64  # noqa: E402
-import re  # noqa: E402
-import struct  # noqa: E402
-import zlib  # noqa: E402
-
-REPORT_SECTIONS = ("curves", "evaluation", "attention", "rollout")
-REPORT_MAX_BYTES = 2 << 20          # the page stays small enough to mail
-BLANK_FRAME_STD = 10.0              # a blank (one-colour) frame has pixel std 0; a scene has far more
-
-
-def _report_of(run):
-    with open(os.path.join(run, "report.html")) as f:
-        return f.read()
-
-
-def _png_pixels(png):
-    """(h, w, 3) uint8 of a PNG as draw.png_bytes writes it (RGB, 'Up' filter on every row)."""
-    pos, idat = len(draw.PNG_SIGNATURE), b""
-    while pos < len(png):
-        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
-        data, pos = png[pos + 8:pos + 8 + length], pos + 12 + length
-        if kind == b"IHDR":
-            width, height = struct.unpack(">II", data[:8])
-        elif kind == b"IDAT":
-            idat += data
-    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, 1 + 3 * width)
-    assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
-    return (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).astype(np.uint8).reshape(height, width, 3)
-
-
-def _apng_frames(png):
-    """The frames (F, h, w, 3) a viewer shows for an APNG as draw.apng_bytes writes it: every
-    chunk's CRC and every sequence number checked, each frame's rectangle decoded and blended
-    (source for the first, alpha over the last for the others)."""
-    assert png.startswith(draw.PNG_SIGNATURE)
-    pos, chunks = len(draw.PNG_SIGNATURE), []
-    while pos < len(png):
-        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
-        data, crc = png[pos + 8:pos + 8 + length], struct.unpack(">I", png[pos + 8 + length:pos + 12 + length])[0]
-        assert crc == zlib.crc32(kind + data), kind
-        chunks.append((kind, data))
-        pos += 12 + length
-    width, height, depth, colour = struct.unpack(">IIBB", chunks[0][1][:10])
-    assert chunks[0][0] == b"IHDR" and (depth, colour) == (8, draw.PNG_COLOUR_RGBA) and chunks[-1][0] == b"IEND"
-    count, plays = struct.unpack(">II", chunks[1][1])
-    assert chunks[1][0] == b"acTL" and plays == 0
-    canvas, frames, sequence = np.zeros((height, width, 3), np.int64), [], 0
-    for kind, data in chunks[2:-1]:
-        if kind == b"fcTL":
-            seq, w, h, x, y, _, _, dispose, blend = struct.unpack(">IIIIIHHBB", data)
-            assert seq == sequence and dispose == 0 and blend == (len(frames) > 0)
-            sequence += 1
-            continue
-        if kind == b"fdAT":
-            assert struct.unpack(">I", data[:4])[0] == sequence
-            data, sequence = data[4:], sequence + 1
-        rows = np.frombuffer(zlib.decompress(data), np.uint8).reshape(h, 1 + 4 * w)
-        assert (rows[:, 0] == draw.PNG_FILTER_UP).all()
-        rgba = (np.cumsum(rows[:, 1:], 0, dtype=np.int64) % 256).reshape(h, w, 4)
-        over = rgba[..., 3:] == 255
-        assert ((rgba[..., 3] == 255) | (rgba[..., 3] == 0)).all()
-        canvas[y:y + h, x:x + w] = np.where(over, rgba[..., :3], canvas[y:y + h, x:x + w])
-        frames.append(canvas.copy())
-    assert len(frames) == count
-    return np.stack(frames)
-
-
-@pytest.mark.parametrize("tolerance", [0, 8])
-def test_animated_png_plays_back_the_frames_it_was_given(tolerance):
-    """draw.apng_bytes: a valid APNG whose played frames equal the given ones (tolerance 0) or stay
-    within the tolerance of them (only changed rectangles stored), held frames included."""
-    rng = np.random.default_rng(0)
-    frames = np.repeat(rng.integers(0, 256, (1, 20, 30, 3)), 6, 0).astype(np.uint8)   # a still background
-    for i in range(1, 5):
-        frames[i, 4:9, 3 * i:3 * i + 6] = (250, 10, 10)                       # a square moving right
-        frames[i] = np.clip(frames[i].astype(int) + rng.integers(-3, 4, frames[i].shape), 0, 255)  # shading noise
-    png = draw.apng_bytes(frames, 80, tolerance)
-    played = _apng_frames(png)
-    assert played.shape == frames.shape
-    assert np.abs(played - frames).max() <= tolerance
-    if tolerance:                                                           # the noise is not redrawn: smaller
-        assert len(png) < 0.8 * len(draw.apng_bytes(frames, 80, 0))
-
-
-@pytest.fixture(scope="module")
-def report_run(tmp_path_factory):
-    """A 2-iteration PhysGraph run without its evaluation table (tiny_run's report has one), then
-    its report by `python ppo.py --report` in a fresh process (ppo.py sets MUJOCO_GL before mujoco
-    is imported; this test process imported it already)."""
-    out = str(tmp_path_factory.mktemp("report"))
-    assert ppo.main(TINY + ["--policy", "physgraph", "--steps", "64", "--no-eval", "--out", out]) == 0
-    assert not os.path.exists(os.path.join(out, "report.html"))                      # --no-eval: no report either
-    result = subprocess.run([sys.executable, "ppo.py", "--report", out, "--threads", "1"], capture_output=True,
-                            text=True, cwd=os.path.dirname(os.path.abspath(ppo.__file__)))
-    assert result.returncode == 0 and "report.html" in result.stdout, result.stderr
-    return _report_of(out)
-
-
-def test_report_of_a_tiny_run_has_every_section(report_run):
-    page = report_run
-    assert len(page.encode()) < REPORT_MAX_BYTES
-    for key in REPORT_SECTIONS:
-        assert f'<section id="{key}">' in page
-    assert page.count("<polyline") >= len(report_tool.REPORT_CURVES)                      # one curve per chart
-    assert "No evaluation.md in the run folder" in page                              # trained with --no-eval
-    for group in ("serial heads", "synergy heads", "global heads"):
-        assert f"<h4>{group}</h4>" in page
-    for name in (*report_tool.BIAS_TERMS, "[POL]", "rh_state", "rh_thumb3", "lh_pinky1", "spoon", "bread"):
-        assert f">{name}<" in page, name                                            # terms and token names
-    assert page.count("the most contacts") == 1 and '<p class="facts">Measured over' in page
-    assert "No rendered frames:" in page or page.count("zero-action replay</th>") >= 1
-    # self-contained: every image inline, nothing to fetch
-    assert not re.findall(r'(?:src|href)="(?!data:)', page)
-
-
-def test_a_rendered_frame_is_not_blank(report_run):
-    reason = re.search(r"No rendered frames: ([^<]*)", report_run)
-    if reason:
-        pytest.skip(f"no GL backend: {reason.group(1)}")
-    strip = report_run[report_run.index('<section id="rollout">'):]
-    frames = re.findall(r'<img src="data:image/png;base64,([^"]+)"', strip)
-    assert len(frames) >= 2 * 2                                                     # policy and replay rows
-    pixels = _png_pixels(base64.b64decode(frames[0]))
-    assert pixels.shape == (report_tool.FRAME_HEIGHT, report_tool.FRAME_WIDTH, 3)
-    assert pixels.std() > BLANK_FRAME_STD and len(np.unique(pixels.reshape(-1, 3), axis=0)) > 100
-
-
-def test_training_writes_the_report_and_the_mlp_has_no_attention(tiny_run, tmp_path, monkeypatch):
-    page = _report_of(tiny_run)                                                     # written by the training
-    for key in REPORT_SECTIONS:
-        assert f'<section id="{key}">' in page
-    assert "<td>mlp, mean</td><td>frame 0 (perturbed)</td>" in page                 # the evaluation table
-    assert "The MLP baseline has no attention" in page and "head 0" not in page
-    run = str(tmp_path / "no_report")                                               # --no-report: the table only
-    assert ppo.main(TINY + ["--steps", "32", "--no-report", "--out", run]) == 0
-    assert os.path.exists(os.path.join(run, "evaluation.json")) and not os.path.exists(os.path.join(run, "report.html"))
-
-
-def test_attention_rows_sum_to_one_and_the_bias_terms_sum_to_the_bias(policy):
-    randomise_bias(policy.bias)
-    obs = make_obs(1, contacts=[(0, THUMB3, TOOL)])
-    maps = report_tool.attention_and_bias(policy, obs)
-    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
-    *_, info = policy(obs, return_attention=True)
-    torch.testing.assert_close(sum(maps["terms"].values()), maps["bias"])
-    torch.testing.assert_close(maps["bias"], info["bias"][0])                         # the bias the attention used
-    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
-    maps = report_tool.attention_and_bias(no_bias, obs)
-    assert "terms" not in maps
-    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
-    labels = report_tool.token_labels(small_graph())
-    page = report_tool.report_attention_frame(no_bias, obs, labels, report_tool.token_blocks(small_graph()))
-    assert "bias terms" not in page and page.count("<h4>") == 3 and ">rh_thumb3<" in page     # three head groups
-
-
-def test_report_of_a_folder_without_a_checkpoint_exits_2(tmp_path, capfd):
-    """--report runs python -m tools.report in a process of its own: its one line reaches stderr."""
-    assert ppo.main(["--report", str(tmp_path)]) == 2
-    err = capfd.readouterr().err.strip()
-    assert f"checkpoint not found: {tmp_path}" in err and len(err.splitlines()) == 1
-    assert not os.path.exists(tmp_path / "report.html")
-
-
-def test_play_runs_tools_play_which_refuses_in_one_line_without_a_display(tiny_run, monkeypatch, capfd):
-    """--play runs python -m tools.play in a process of its own, from the caller's folder: without a
-    display it says so in one line, exit code 2."""
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.chdir(os.path.dirname(tiny_run))
-    assert ppo.main(["--play", os.path.join(os.path.basename(tiny_run), "checkpoint.pt")]) == 2
-    err = capfd.readouterr().err.strip()
-    assert "--play needs a display" in err and len(err.splitlines()) == 1
-
-
-# ==============================================================================================
-# tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement)
-# ==============================================================================================
-from tools import stats  # noqa: E402
-
-
-# ---- tools/stats.py: rliable-style few-seed statistics ----
+# ---- tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement) ----
 
 def test_stats_iqm_by_hand():
     # n = 8: floor(8/4) = 2 dropped per end, mean(2, 3, 4, 5) = 3.5 (order of input irrelevant)
@@ -2918,67 +2735,141 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     assert "SR from perturbed frame 0</text>" in (tmp_path / "table" / "curves_cut_bread_artimano.svg").read_text()
 
 
-# ---- The `shape` token layout: each part's mass and BPS code (tasks/_shape.py) ----
+# ---- the run report: tools/report.py ----
 
-def _part_scene(*parts):
-    """A MuJoCo model of free bodies, each (name, pos, quat, box half-sizes, density)."""
-    bodies = "".join(f'<body name="{n}" pos="{" ".join(map(str, p))}" quat="{" ".join(map(str, q))}"><freejoint/>'
-                     f'<geom type="box" size="{" ".join(map(str, s))}" density="{d}"/>'
-                     f'<geom type="capsule" fromto="0 0 0 0 0 {2 * s[2]}" size="{s[0] / 2}" density="{d}"/></body>'
-                     for n, p, q, s, d in parts)
-    return mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{bodies}</worldbody></mujoco>")
+REPORT_SECTIONS = ("curves", "evaluation", "attention", "rollout")
+
+REPORT_MAX_BYTES = 2 << 20          # the page stays small enough to mail
+
+BLANK_FRAME_STD = 10.0              # a blank (one-colour) frame has pixel std 0; a scene has far more
 
 
-def test_bps_of_a_part_follows_its_shape_not_its_pose():
-    """Two identical parts at different world poses encode identically; a part scaled by 1.25 (sizes
-    and so mass) encodes differently; the features are the mass over MASS_SCALE, then distances from
-    the fixed basis points to the surface over BPS_RADIUS (a basis point inside the box: its distance
-    to the nearest face)."""
-    size = (0.02, 0.05, 0.01)
-    model = _part_scene(("a", (0, 0, 0.1), (1, 0, 0, 0), size, 500),
-                        ("b", (0.3, -0.2, 0.4), (0.7071068, 0.3, 0.6, 0.2), size, 500),
-                        ("c", (0, 0, 0.1), (1, 0, 0, 0), tuple(1.25 * x for x in size), 500))
-    a, b, c = (tasks.shape_features(model, n) for n in "abc")
-    assert a.shape == (tasks.SHAPE_DIM,) and a.dtype == np.float32
-    np.testing.assert_allclose(a, b, atol=1e-5)
-    assert np.abs(a - c).mean() > 0.01 and c[0] > a[0]
-    assert a[0] == pytest.approx(model.body_subtreemass[model.body("a").id] / tasks._shape.MASS_SCALE)
-    basis, half = tasks._shape.basis_points(), np.array(size)
-    inside = np.all(np.abs(basis) < half, axis=1)
-    expected = (half - np.abs(basis[inside])).min(1)             # the capsule sits above z = 0: not nearer
-    np.testing.assert_allclose(a[1:][inside] * tasks._shape.BPS_RADIUS, expected, atol=3e-3)
+@pytest.mark.slow
+def test_report_of_a_tiny_run_has_every_section(report_run):
+    page = report_run
+    assert len(page.encode()) < REPORT_MAX_BYTES
+    for key in REPORT_SECTIONS:
+        assert f'<section id="{key}">' in page
+    assert page.count("<polyline") >= len(report_tool.REPORT_CURVES)                      # one curve per chart
+    assert "No evaluation.md in the run folder" in page                              # trained with --no-eval
+    for group in ("serial heads", "synergy heads", "global heads"):
+        assert f"<h4>{group}</h4>" in page
+    for name in (*report_tool.BIAS_TERMS, "[POL]", "rh_state", "rh_thumb3", "lh_pinky1", "spoon", "bread"):
+        assert f">{name}<" in page, name                                            # terms and token names
+    assert page.count("the most contacts") == 1 and '<p class="facts">Measured over' in page
+    assert "No rendered frames:" in page or page.count("zero-action replay</th>") >= 1
+    # self-contained: every image inline, nothing to fetch
+    assert not re.findall(r'(?:src|href)="(?!data:)', page)
 
 
-def test_shape_tokens_carry_each_parts_code_at_fixed_scale_past_the_normaliser():
-    """With tokens="shape" the tool and object tokens end with their part's shape features, the same
-    in every env and step; both policies' normalisers pass those features through as they are
-    (a running normaliser would turn a feature constant in training into +-5 on a new part)."""
-    e = envlib.Env("cut_bread", num_envs=3, seed=0, tokens="shape")
-    shape = envlib.part_layout("shape")[0]["shape"]
-    want = np.stack([tasks.shape_features(e.model, n) for n in ("knife", "bread")])
-    obs = e.reset()
-    for _ in range(2):
-        torch.testing.assert_close(obs["tokens"][:, e.part_token, shape], torch.as_tensor(want).expand(3, 2, -1))
-        obs = e.step(torch.zeros(3, e.num_actions))[0]
-    assert e.flat_fixed.sum() == 2 * tasks.SHAPE_DIM and not envlib.Env("cut_bread", num_envs=1).flat_fixed.any()
-    for name in ppo.POLICIES:
-        policy = ppo.make_policy(name, e)
-        policy.update_normalizer({**obs, "tokens": obs["tokens"] * 3 + 1, "flat": obs["flat"] * 3 + 1})
-        if name == "mlp":
-            out = policy.flat_norm(obs["flat"])
-            torch.testing.assert_close(out[:, e.flat_fixed], obs["flat"][:, e.flat_fixed], rtol=0, atol=0)
-            assert not torch.equal(out[:, ~e.flat_fixed], obs["flat"][:, ~e.flat_fixed])
-        else:
-            out = policy.token_norm(obs["tokens"])
-            torch.testing.assert_close(out[:, e.part_token, shape], obs["tokens"][:, e.part_token, shape], rtol=0, atol=0)
-            assert not torch.equal(out[:, e.part_token, :shape.start], obs["tokens"][:, e.part_token, :shape.start])
+@pytest.mark.slow
+def test_a_rendered_frame_is_not_blank(report_run):
+    reason = re.search(r"No rendered frames: ([^<]*)", report_run)
+    if reason:
+        pytest.skip(f"no GL backend: {reason.group(1)}")
+    strip = report_run[report_run.index('<section id="rollout">'):]
+    frames = re.findall(r'<img src="data:image/png;base64,([^"]+)"', strip)
+    assert len(frames) >= 2 * 2                                                     # policy and replay rows
+    pixels = _png_pixels(base64.b64decode(frames[0]))
+    assert pixels.shape == (report_tool.FRAME_HEIGHT, report_tool.FRAME_WIDTH, 3)
+    assert pixels.std() > BLANK_FRAME_STD and len(np.unique(pixels.reshape(-1, 3), axis=0)) > 100
 
 
+@pytest.mark.slow
+def test_training_writes_the_report_and_the_mlp_has_no_attention(tiny_run, tmp_path, monkeypatch):
+    page = report_of(tiny_run)                                                     # written by the training
+    for key in REPORT_SECTIONS:
+        assert f'<section id="{key}">' in page
+    assert "<td>mlp, mean</td><td>frame 0 (perturbed)</td>" in page                 # the evaluation table
+    assert "The MLP baseline has no attention" in page and "head 0" not in page
+    run = str(tmp_path / "no_report")                                               # --no-report: the table only
+    assert ppo.main(TINY + ["--steps", "32", "--no-report", "--out", run]) == 0
+    assert os.path.exists(os.path.join(run, "evaluation.json")) and not os.path.exists(os.path.join(run, "report.html"))
 
-@pytest.mark.parametrize("policy", ppo.POLICIES)
-def test_every_policy_trains_and_evaluates_on_the_shape_layout(policy, tmp_path, capfd):
-    out = str(tmp_path / policy)
-    assert ppo.main(TINY + ["--policy", policy, "--tokens", "shape", "--steps", "32", "--no-report", "--out", out]) == 0
-    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
-    assert ckpt["meta"]["tokens"] == "shape" and ckpt["meta"]["token_dim"][-1] == envlib.part_layout("shape")[1]
-    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
+
+def test_report_attention_rows_sum_to_one_and_show_the_bias_and_its_terms(policy):
+    """The report's maps of one sample: attention rows that sum to one, the bias the attention used
+    and its terms (whose sum is the bias: test_bias_terms_sum_to_the_bias); without a bias, no terms."""
+    randomise_bias(policy.bias)
+    obs = make_obs(1, contacts=[(0, THUMB3, TOOL)])
+    maps = report_tool.attention_and_bias(policy, obs)
+    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
+    *_, info = policy(obs, return_attention=True)
+    torch.testing.assert_close(maps["bias"], info["bias"][0])                         # the bias the attention used
+    terms = policy.bias.terms(obs["contact"], obs["pos"])
+    assert maps["terms"].keys() == terms.keys()
+    for name, term in terms.items():
+        torch.testing.assert_close(maps["terms"][name], term[0], msg=name)
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    maps = report_tool.attention_and_bias(no_bias, obs)
+    assert "terms" not in maps
+    torch.testing.assert_close(maps["attention"].sum(-1), torch.ones(CFG.n_heads, T + 1))
+    labels = report_tool.token_labels(small_graph())
+    page = report_tool.report_attention_frame(no_bias, obs, labels, report_tool.token_blocks(small_graph()))
+    assert "bias terms" not in page and page.count("<h4>") == 3 and ">rh_thumb3<" in page     # three head groups
+
+
+def test_report_of_a_folder_without_a_checkpoint_exits_2(tmp_path, capfd):
+    """--report runs python -m tools.report in a process of its own: its one line reaches stderr."""
+    assert ppo.main(["--report", str(tmp_path)]) == 2
+    err = capfd.readouterr().err.strip()
+    assert f"checkpoint not found: {tmp_path}" in err and len(err.splitlines()) == 1
+    assert not os.path.exists(tmp_path / "report.html")
+
+
+# ---- play: tools/play.py ----
+
+@pytest.mark.slow
+def test_play_runs_tools_play_which_refuses_in_one_line_without_a_display(tiny_run, monkeypatch, capfd):
+    """--play runs python -m tools.play in a process of its own, from the caller's folder: without a
+    display it says so in one line, exit code 2."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.chdir(os.path.dirname(tiny_run))
+    assert ppo.main(["--play", os.path.join(os.path.basename(tiny_run), "checkpoint.pt")]) == 2
+    err = capfd.readouterr().err.strip()
+    assert "--play needs a display" in err and len(err.splitlines()) == 1
+
+
+# ---- bench.py bias: the bias measurements ----
+
+def test_bias_measurements_see_what_the_bias_sees():
+    """bench.py bias: contacts and positions move the full policy's actions and never the no-bias
+    policy's; a uniform-attention baseline is what it says."""
+    torch.manual_seed(0)
+    full = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    no_bias = pg.PhysGraphPolicy(small_graph(), A, dataclasses.replace(CFG, use_bias=False))
+    obs = make_obs(4, contacts=[(0, THUMB3, TOOL), (2, PALM, OBJECT)])
+    for model in (full, no_bias):
+        model.update_normalizer(obs)
+    s_full, s_none = diagnostics.action_sensitivity(full, obs), diagnostics.action_sensitivity(no_bias, obs)
+    for key in ("no_contacts", "all_contacts", "positions_1cm"):
+        assert s_full[f"sensitivity_{key}"] > 0 and f"sensitivity_{key}" not in s_none   # not its inputs
+    assert s_none["sensitivity_tokens_swapped"] > 0
+    stats = diagnostics.attention_statistics(full, obs)
+    serial = full.graph.lift(torch.nn.functional.pad(full.graph.serial_mask, (0, 1, 0, 1)))[1:]
+    assert stats["serial_on_serial_pairs_uniform"] == pytest.approx((serial.sum(-1) / (T + 1)).mean().item())
+    assert stats["serial_on_serial_pairs"] > stats["serial_on_serial_pairs_uniform"]
+
+
+def test_bias_diagnostics_remove_contact_where_the_layout_puts_it():
+    """bench.py bias's "contacts removed from the tokens": the link tokens' flag and force with
+    `current` tokens, the state tokens' fingertip forces with `release` tokens, nothing else."""
+    for tokens in envlib.TOKEN_LAYOUTS:
+        e = envlib.Env("spread_bread", num_envs=1, tokens=tokens)
+        mask = diagnostics.token_contact_features(e)                             # (T, F)
+        kind, cols = (("_link", [e.link_slices["contact"], e.link_slices["contact_force"]]) if tokens == "current"
+                      else ("_state", [e.state_slices["tip_force"]]))
+        want = torch.zeros_like(mask)
+        for t, type_id in enumerate(e.graph["token_type"]):
+            if e.graph["token_type_names"][type_id].endswith(kind):
+                for c in cols:
+                    want[t, c] = True
+        assert torch.equal(mask, want) and mask.any()
+
+
+@pytest.mark.slow
+def test_bench_bias_refuses_bad_checkpoints_in_one_line(tiny_run, capsys):
+    assert bench.main(["bias", os.path.join(tiny_run, "missing.pt")]) == 2
+    assert bench.main(["bias", os.path.join(tiny_run, "checkpoint.pt")]) == 2     # an MLP run
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "not found" in err[0] and "no bias" in err[1]
