@@ -969,6 +969,62 @@ def test_release_tokens_carry_tip_forces_in_the_state_token_and_no_link_contact(
             assert not np.array_equal(env._state_tokens(changed), env._state_tokens(state))
 
 
+# ---- the `shape` token layout: each part's mass and BPS code (tasks/_shape.py) ----
+
+def _part_scene(*parts):
+    """A MuJoCo model of free bodies, each (name, pos, quat, box half-sizes, density)."""
+    bodies = "".join(f'<body name="{n}" pos="{" ".join(map(str, p))}" quat="{" ".join(map(str, q))}"><freejoint/>'
+                     f'<geom type="box" size="{" ".join(map(str, s))}" density="{d}"/>'
+                     f'<geom type="capsule" fromto="0 0 0 0 0 {2 * s[2]}" size="{s[0] / 2}" density="{d}"/></body>'
+                     for n, p, q, s, d in parts)
+    return mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{bodies}</worldbody></mujoco>")
+
+
+def test_bps_of_a_part_follows_its_shape_not_its_pose():
+    """Two identical parts at different world poses encode identically; a part scaled by 1.25 (sizes
+    and so mass) encodes differently; the features are the mass over MASS_SCALE, then distances from
+    the fixed basis points to the surface over BPS_RADIUS (a basis point inside the box: its distance
+    to the nearest face)."""
+    size = (0.02, 0.05, 0.01)
+    model = _part_scene(("a", (0, 0, 0.1), (1, 0, 0, 0), size, 500),
+                        ("b", (0.3, -0.2, 0.4), (0.7071068, 0.3, 0.6, 0.2), size, 500),
+                        ("c", (0, 0, 0.1), (1, 0, 0, 0), tuple(1.25 * x for x in size), 500))
+    a, b, c = (tasks.shape_features(model, n) for n in "abc")
+    assert a.shape == (tasks.SHAPE_DIM,) and a.dtype == np.float32
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    assert np.abs(a - c).mean() > 0.01 and c[0] > a[0]
+    assert a[0] == pytest.approx(model.body_subtreemass[model.body("a").id] / tasks._shape.MASS_SCALE)
+    basis, half = tasks._shape.basis_points(), np.array(size)
+    inside = np.all(np.abs(basis) < half, axis=1)
+    expected = (half - np.abs(basis[inside])).min(1)             # the capsule sits above z = 0: not nearer
+    np.testing.assert_allclose(a[1:][inside] * tasks._shape.BPS_RADIUS, expected, atol=3e-3)
+
+
+def test_shape_tokens_carry_each_parts_code_at_fixed_scale_past_the_normaliser():
+    """With tokens="shape" the tool and object tokens end with their part's shape features, the same
+    in every env and step; both policies' normalisers pass those features through as they are
+    (a running normaliser would turn a feature constant in training into +-5 on a new part)."""
+    e = envlib.Env("cut_bread", num_envs=3, seed=0, tokens="shape")
+    shape = envlib.part_layout("shape")[0]["shape"]
+    want = np.stack([tasks.shape_features(e.model, n) for n in ("knife", "bread")])
+    obs = e.reset()
+    for _ in range(2):
+        torch.testing.assert_close(obs["tokens"][:, e.part_token, shape], torch.as_tensor(want).expand(3, 2, -1))
+        obs = e.step(torch.zeros(3, e.num_actions))[0]
+    assert e.flat_fixed.sum() == 2 * tasks.SHAPE_DIM and not envlib.Env("cut_bread", num_envs=1).flat_fixed.any()
+    for name in ppo.POLICIES:
+        policy = ppo.make_policy(name, e)
+        policy.update_normalizer({**obs, "tokens": obs["tokens"] * 3 + 1, "flat": obs["flat"] * 3 + 1})
+        if name == "mlp":
+            out = policy.flat_norm(obs["flat"])
+            torch.testing.assert_close(out[:, e.flat_fixed], obs["flat"][:, e.flat_fixed], rtol=0, atol=0)
+            assert not torch.equal(out[:, ~e.flat_fixed], obs["flat"][:, ~e.flat_fixed])
+        else:
+            out = policy.token_norm(obs["tokens"])
+            torch.testing.assert_close(out[:, e.part_token, shape], obs["tokens"][:, e.part_token, shape], rtol=0, atol=0)
+            assert not torch.equal(out[:, e.part_token, :shape.start], obs["tokens"][:, e.part_token, :shape.start])
+
+
 # ---- reward, failures and metrics ----
 
 def test_reward_terms_on_known_states(replay_env):
@@ -1700,6 +1756,16 @@ def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
                             "--out", out]) == 0
     reloaded, saved, _ = evaltool.load_for_eval(os.path.join(out, "checkpoint.pt"), ppo.Args())
     assert saved.no_contact_bias and not reloaded.cfg.contact_edges
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ppo.POLICIES)
+def test_every_policy_trains_and_evaluates_on_the_shape_layout(policy, tmp_path, capfd):
+    out = str(tmp_path / policy)
+    assert ppo.main(TINY + ["--policy", policy, "--tokens", "shape", "--steps", "32", "--no-report", "--out", out]) == 0
+    ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
+    assert ckpt["meta"]["tokens"] == "shape" and ckpt["meta"]["token_dim"][-1] == envlib.part_layout("shape")[1]
+    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
 
 
 @pytest.mark.slow
