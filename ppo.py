@@ -715,9 +715,12 @@ def run_tool(module, *argv):
 
 
 def open_env(args, **kwargs):
-    """envlib.Env of args' task, hand, reference recipe and token layout (a bad reference file: UsageError)."""
+    """envlib.Env of args' task, hand, reference recipe and token layout (a bad reference file, or a
+    reference that cannot be built for this hand: UsageError)."""
     try:
         return envlib.Env(args.task, args.hand, reference=args.reference, tokens=args.tokens, **kwargs)
+    except tasks.ReferenceBuildError as exc:
+        raise UsageError(str(exc)) from None
     except ValueError as exc:
         if args.task.endswith(".npz"):
             raise UsageError(str(exc)) from None

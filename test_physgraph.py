@@ -56,6 +56,7 @@ import bench
 import env as envlib
 import hands
 import hands.rotation
+from hands import retarget
 import physgraph as pg
 import ppo
 import tasks
@@ -1370,6 +1371,65 @@ def test_retargeted_reference_fits_the_fingertips_and_replays_a_second(hand):
         obs, reward, _, _, info = e.step(torch.zeros(e.num_envs, e.num_actions))
         assert info["diverged"] == 0 and torch.isfinite(obs["tokens"]).all() and torch.isfinite(reward).all()
     assert obs["tokens"].shape == (2, 2 * (HAND_FACTS[hand][0] + 1) + 2, e.token_dim)
+
+
+def test_the_fingertip_fit_restarts_and_keeps_the_closest():
+    """fit_fingertips from open fingers is at least as close to the targets as one damped least-squares
+    fit from there (it keeps the best of that and RETARGET_RESTARTS); on scoop_bowl Shadow's thumb fitted
+    from open fingers alone stalls 46 mm (summed) from ArtiMANO's fingertips, 13 mm with the restarts."""
+    task = tasks.get("cut_bread")
+    model = tasks.scene_spec(task, "shadow").compile()
+    data, hj = mujoco.MjData(model), hands.hand_joints(model, "rh")
+    sites = [model.site(f"rh_{f}_tip").id for f in hj.fingers]
+    start = np.clip(np.zeros(len(hj.names)), hj.lower, hj.upper)
+    hj.set_fingers(data.qpos, 0.6 * hj.upper[hj.finger])
+    mujoco.mj_kinematics(model, data)
+    targets = data.site_xpos[sites].copy()   # reachable: the tips of a half-closed hand
+    data.qpos[:] = model.qpos0
+
+    def tip_distance(q):
+        data.qpos[hj.qpos] = q
+        hj.couple(data.qpos)
+        mujoco.mj_kinematics(model, data)
+        return np.linalg.norm(data.site_xpos[sites] - targets, axis=1).sum()
+    single = tip_distance(retarget._damped_least_squares(model, data, hj, sites, targets, start.copy()))
+    best = tip_distance(retarget.fit_fingertips(model, data, hj, sites, targets, start.copy()))
+    assert best <= single + 1e-9 and best < 0.005
+
+
+def test_a_grasp_whose_finger_never_reaches_the_part_fails_at_build_time():
+    """check_grasp_closes: with the fingers open, a finger of the source grasp (its fingertip on the
+    part) is off the part: ReferenceBuildError naming task/hand, side, finger and its nearest link; at the
+    closed grasp of the clean reference it passes. The command line says it in one line, exit 2."""
+    task = tasks.get("cut_bread")
+    model, clean = tasks.scene_spec(task, "artimano").compile(), tasks.load_reference(task, "artimano", "clean")
+    data, hj = mujoco.MjData(model), hands.hand_joints(model, "rh")
+    in_palm = np.array(task.tool_in_palm)
+    tasks._grasp.grasp_scene_at_home(model, data, task, "rh", in_palm)
+    touching = np.zeros(len(hj.fingers))   # every source fingertip on the part
+    hj.set_fingers(data.qpos, np.zeros(len(hj.finger)))   # open
+    tasks._scene.kinematics_and_contacts(model, data)
+    with pytest.raises(tasks.ReferenceBuildError, match=r"grasp of cut_bread/artimano, rh: closing never brings rh_thumb "
+                                                          r"onto the knife \(its nearest link rh_thumb\d stays [\d.]+ mm off"):
+        tasks._reference.check_grasp_closes(model, data, "cut_bread/artimano", "rh", "knife", touching)
+    hj.set_fingers(data.qpos, clean["contact_ctrl"][0, hj.ctrl[hj.finger]])
+    tasks._scene.kinematics_and_contacts(model, data)
+    tasks._reference.check_grasp_closes(model, data, "cut_bread/artimano", "rh", "knife", clean["tip_dist"][0, :5])
+
+
+def test_a_reference_that_cannot_be_built_is_one_line_and_exit_2(monkeypatch, capfd, tmp_path):
+    """ppo.py and tools.replay print the ReferenceBuildError in one line and exit 2, writing nothing."""
+    line = "grasp of scoop_bowl/inspire, rh: closing never brings rh_thumb onto the spoon"
+
+    def refuse(task, hand, recipe="demonstration"):
+        raise tasks.ReferenceBuildError(line)
+    monkeypatch.setattr(tasks, "load_reference", refuse)
+    out = tmp_path / "run"
+    assert ppo.main(["--task", "scoop_bowl", "--hand", "inspire", "--steps", "64", "--out", str(out)]) == 2
+    assert capfd.readouterr().err == f"error: {line}\n" and not out.exists()
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main(["scoop_bowl", "--hand", "inspire", "--episodes", "2"])
+    assert exit_.value.code == 2 and capfd.readouterr().err == f"error: {line}\n"
 
 
 # ---- reference files ----

@@ -39,8 +39,8 @@ from tasks._scene import (HAND_HOME, PHYSICS_DT, SUBSTEPS, deepest_penetration, 
                           parts_near_table, perturbed_start, scene_qpos, scene_spec, tool_joint_adr)
 from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, demonstration_errors,  # noqa: F401
                                   penetration_report)
-from tasks._reference import (MAX_PENETRATION, RECIPES, SOURCE_HAND, Grasp, demonstration_reference,  # noqa: F401
-                              load_reference, retarget_reference, synthesise_reference)
+from tasks._reference import (MAX_PENETRATION, RECIPES, SOURCE_HAND, Grasp, ReferenceBuildError,  # noqa: F401
+                              demonstration_reference, load_reference, retarget_reference, synthesise_reference)
 from tasks._reference_file import REFERENCE_FILE_SCHEMA, reference_from_file, save_reference_file  # noqa: F401
 from tasks._shape import SHAPE_DIM, shape_features  # noqa: F401
 

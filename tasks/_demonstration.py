@@ -100,8 +100,8 @@ def smooth_noise(rng, frames, channels, sigma_frames):
 def demonstration_errors(model, task, hand, frames, errors=DEMONSTRATION_ERRORS):
     """The errors added to a clean reference: {side: (wrist position (K, 3), wrist rotation
     vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from task (and hand),
-    at `errors` times the task's capture_error_scale."""
-    errors = errors.scaled(task.capture_error_scale)
+    at `errors` times the task's capture_error_scale and its hand_error_scale for this hand."""
+    errors = errors.scaled(task.capture_error_scale * task.hand_error_scale.get(hand, 1.0))
     sigma = errors.smoothing * FPS
     out = {}
     for side in hands.SIDES:

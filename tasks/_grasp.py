@@ -81,13 +81,14 @@ def grasp_scene_at_home(model, data, task, side, in_palm):
     return part_q
 
 
-def close_grasp(model, task, side, in_palm, tool_joint=(), start=None, from_fit=False):
+def close_grasp(model, task, side, in_palm, tool_joint=(), start=None, from_fit=False, hold=None):
     """Close side's fingers onto its part held at in_palm (7,) (the tool's joints at tool_joint,
     right hand only), from open fingers or from finger angles start (G,). from_fit: start is a
     retargeting fit, which may reach into the part: each link is first moved out of it, closing
     only flexes (abduction and rotation keep the fit), and backing off may turn a joint either
-    way. Returns the finger angles (G,) and which of them squeeze the part (flexion joints whose
-    link touched)."""
+    way. hold (G,) bool: joints kept at start (a finger placed onto the part, which flexing would
+    take off it). Returns the finger angles (G,) and which of them squeeze the part (flexion
+    joints, not held, whose link touched)."""
     model = without_gravity(model)
     data = mujoco.MjData(model)
     hj = hands.hand_joints(model, side)
@@ -95,6 +96,8 @@ def close_grasp(model, task, side, in_palm, tool_joint=(), start=None, from_fit=
     target = np.array([_closing_target(n, hj.upper[k], task) for n, k in zip(hj.finger_names, hj.finger)])
     if from_fit:
         target = np.where(flexion, target, start)
+    hold = np.zeros(len(target), bool) if hold is None else np.asarray(hold, bool)
+    target = np.where(hold, start if start is not None else 0.0, target)
     part = held_part(task, side)[0]
     joint_qpos, joint_dof = tool_joint_adr(model, task) if side == "rh" and len(tool_joint) else ([], [])
     pin = _PinnedPart(part_qpos_adr(model, part), grasp_scene_at_home(model, data, task, side, in_palm),
@@ -112,7 +115,7 @@ def close_grasp(model, task, side, in_palm, tool_joint=(), start=None, from_fit=
         _pinned_step(model, data, pin)
     data.qvel[:] = 0.0
     q = back_off(model, data, hj, data.qpos[hj.qpos[hj.finger]].copy(), part_bodies, either_way=from_fit)
-    return q, touched & flexion
+    return q, touched & flexion & ~hold
 
 
 def _pinned_step(model, data, pin):
@@ -212,19 +215,20 @@ def _back_off_along_tool_joint(model, task, in_palm, tool_joint, grip):
     return out
 
 
-def grasp_per_frame(model, task, side, in_palm, tool_joint, start=None, from_fit=False):
+def grasp_per_frame(model, task, side, in_palm, tool_joint, start=None, from_fit=False, hold=None):
     """side's grip at every reference frame, (K, G), and which finger joints squeeze (G,).
     A rigid part is grasped once. The right hand on an articulated tool is grasped at each of
     task.grasp_at (angles of the tool's first joint) in turn, each closing from the grip before
     it, and the grips are interpolated over the reference's angle of that joint (tool_joint (K, R))."""
     K = len(tool_joint)
     if not (side == "rh" and task.grasp_at):
-        q, squeezes = close_grasp(model, task, side, in_palm, start=start, from_fit=from_fit)
+        q, squeezes = close_grasp(model, task, side, in_palm, start=start, from_fit=from_fit, hold=hold)
         return np.tile(q, (K, 1)), squeezes
     closed = []
     for angle in task.grasp_at:
         closed.append(close_grasp(model, task, side, in_palm, np.r_[angle, tool_joint[0, 1:]],
-                                  start=closed[-1][0] if closed else start, from_fit=from_fit and not closed))
+                                  start=closed[-1][0] if closed else start, from_fit=from_fit and not closed,
+                                  hold=hold))
     angles = np.array(task.grasp_at)
     order = np.argsort(angles)
     grips = np.array([c[0] for c in closed])[order]  # (grasp_at, G)

@@ -53,6 +53,14 @@ MAX_PENETRATION = 0.005  # m: no hand link deeper than this into tool or object 
 PRELOAD_PENETRATION = 0.004  # m: the pre-load keeps this margin under MAX_PENETRATION
 PRELOAD_CHECK_EVERY = 10  # frames between the pre-load's penetration checks
 RETARGET_CLEARANCE_TRIES = 4  # times the part may move out along the palm normal to fit the grasp
+SOURCE_TOUCH = 0.0  # m: a source fingertip this near its part at frame 0 is in the grasp (its finger must close on it)
+CLOSED_REACH = 0.001  # m: after closing, a finger in the grasp has a link at most this far from the part
+REACH_SAMPLES = 400  # joint samples searched for a touching pose of a finger the fit leaves off the part
+
+
+class ReferenceBuildError(RuntimeError):
+    """A task's reference cannot be built for a hand (a grasp that does not close, links inside a part):
+    one line naming the task, the hand and what failed; the command lines print it and exit 2."""
 
 
 @dataclass
@@ -60,6 +68,7 @@ class Grasp:
     """How one hand's grasp is made: the part's pose in its palm frame and where closing starts."""
     in_palm: np.ndarray  # (7,) the part's pose in the palm frame while held
     start: Optional[np.ndarray] = None  # (G,) finger angles of a retargeting fit; None: close from open
+    hold: Optional[np.ndarray] = None  # (G,) bool: joints the closing keeps at start (fingers placed onto the part)
 
 
 def task_grasps(task):
@@ -88,7 +97,7 @@ def synthesise_targets(model, task, grasps):
         grasp, key = grasps[side], held_part(task, side)[2]
         ctrl[:, hj.ctrl[hj.wrist]] = wrist_ctrl(side, *palm_pose_from_part(ref[key], grasp.in_palm))
         grip, squeezes = grasp_per_frame(model, task, side, grasp.in_palm, ref["tool_joint"], grasp.start,
-                                         from_fit=grasp.start is not None)
+                                         from_fit=grasp.start is not None, hold=grasp.hold)
         contact_ctrl[:, hj.ctrl[hj.wrist]] = ctrl[:, hj.ctrl[hj.wrist]]
         contact_ctrl[:, hj.ctrl[hj.finger]] = np.clip(grip, hj.lower[hj.finger], hj.upper[hj.finger])
         preload.append(_add_preload(model, hjs, task, {**ref, "ctrl": ctrl}, side, grip, squeezes))
@@ -120,7 +129,7 @@ def _add_preload(model, hjs, task, ref, side, grip, squeezes):
 def reference_kinematics(model, task, ref, label, check=True):
     """Step 5: forward kinematics of every frame (link and fingertip poses, fingertip-part and
     tool-object distances, the deepest hand link's penetration into tool or object) added to ref;
-    with check, RuntimeError naming label if a hand link is more than MAX_PENETRATION inside the
+    with check, ReferenceBuildError naming label if a hand link is more than MAX_PENETRATION inside the
     tool or object at some frame."""
     hjs = [hands.hand_joints(model, s) for s in hands.SIDES]
     data = mujoco.MjData(model)
@@ -150,7 +159,7 @@ def reference_kinematics(model, task, ref, label, check=True):
         data.qpos[:] = scene_qpos(model, hjs, task, ref, worst)
         kinematics_and_contacts(model, data)
         pair = deepest_geom_pair(model, data, hand_all, parts[0] | parts[1])
-        raise RuntimeError(f"reference of {label}: {pair[0]} and {pair[1]} overlap by {1000 * deepest.max():.1f} mm "
+        raise ReferenceBuildError(f"reference of {label}: {pair[0]} and {pair[1]} overlap by {1000 * deepest.max():.1f} mm "
                            f"at frame {worst} (limit {1000 * MAX_PENETRATION:.0f} mm)")
     ref.update(link_pos=np.array(link_pos), link_mat=np.array(link_mat), tip_pos=np.array(tip_pos),
                tip_dist=np.array(tip_dist), part_dist=np.array(part_dist), penetration=deepest,
@@ -177,10 +186,65 @@ def demonstration_reference(task, hand, clean, errors=DEMONSTRATION_ERRORS):
 # ---------------------------------------------------------------------------------------------
 # Retargeting: the source hand's reference of a task mapped onto another hand
 
-def _fit_grasp(model, data, task, side, source, source_palm):
+def _finger_gap(model, data, side, finger, part_geoms):
+    """(m, link name): the nearest link of side's finger to the part's geoms in data, and its distance."""
+    links = [n for n in hands.hand_link_names(model) if n.startswith(f"{side}_{finger}")]
+    gaps = [(min(mujoco.mj_geomDistance(model, data, g, pg, 0.1, None) for pg in part_geoms), n)
+            for n in links for g in range(model.body(n).geomadr[0], model.body(n).geomadr[0] + model.body(n).geomnum[0])]
+    return min(gaps)
+
+
+def _part_geoms(model, part):
+    return [g for g in range(model.ngeom) if model.geom_bodyid[g] in hands.subtree_bodies(model, part)]
+
+
+def fingers_off_part(model, data, side, part, source_tip_dist):
+    """[(finger, source finger, gap m, nearest link)] of side's fingers whose source fingertip touches the
+    part (source_tip_dist (F,) of this hand's matched fingers, m) but which have no link within
+    CLOSED_REACH of it in data (at a closed grasp)."""
+    part_geoms = _part_geoms(model, part)
+    off = []
+    for (finger, source_finger), dist in zip(matched_fingertips(hands.hand_joints(model, side), side)[0], source_tip_dist):
+        gap, link = _finger_gap(model, data, side, finger, part_geoms)
+        if dist <= SOURCE_TOUCH and gap > CLOSED_REACH:
+            off.append((finger, source_finger, gap, link))
+    return off
+
+
+def check_grasp_closes(model, data, label, side, part, source_tip_dist):
+    """ReferenceBuildError naming label (task/hand), side, finger and its nearest link if fingers_off_part
+    finds a finger of the source's grasp off the part with data at the closed grasp."""
+    for finger, source_finger, gap, link in fingers_off_part(model, data, side, part, source_tip_dist)[:1]:
+        raise ReferenceBuildError(f"grasp of {label}, {side}: closing never brings {side}_{finger} onto the {part} "
+                                  f"(its nearest link {link} stays {1000 * gap:.1f} mm off; {SOURCE_HAND}'s "
+                                  f"{source_finger} fingertip touches it)")
+
+
+def _bring_onto_part(model, data, hj, side, finger, part, q):
+    """q (G,) with `finger`'s joints at the sample of REACH_SAMPLES (seeded, over their ranges) nearest
+    q at which a link of the finger touches the part (data: the grasp scene); q itself if none does.
+    For a finger that the fingertip fit leaves off the part (a target out of its reach)."""
+    joints = [k for k, name in enumerate(hj.finger_names) if name.startswith(f"{side}_{finger}_")]
+    lower, upper = hj.lower[hj.finger][joints], hj.upper[hj.finger][joints]
+    samples = np.random.default_rng(0).uniform(lower, upper, (REACH_SAMPLES, len(joints)))
+    part_geoms, best, best_move = _part_geoms(model, part), q, np.inf
+    for sample in samples:
+        trial = q.copy()
+        trial[joints] = sample
+        hj.set_fingers(data.qpos, trial)
+        mujoco.mj_kinematics(model, data)
+        move = np.abs(sample - q[joints]).sum()
+        if move < best_move and _finger_gap(model, data, side, finger, part_geoms)[0] <= 0.0:
+            best, best_move = trial, move
+    return best
+
+
+def _fit_grasp(model, data, task, side, source, source_palm, label):
     """side's Grasp for this hand from the source reference at frame 0: the fingertips fitted to
     the source's in the palm frame, and the part moved out along the palm normal (-z) until the
-    grasp closed from that fit no longer sits inside it (a thicker palm, a thumb base under it)."""
+    grasp closed from that fit no longer sits inside it (a thicker palm, a thumb base under it);
+    a finger of the source's grasp that this closing leaves off the part is brought onto it
+    (`_bring_onto_part`) and the grasp closed again. ReferenceBuildError if one still misses it."""
     hj = hands.hand_joints(model, side)
     part, in_palm, _ = held_part(task, side)
     pairs, source_rows = matched_fingertips(hj, side)
@@ -198,17 +262,27 @@ def _fit_grasp(model, data, task, side, source, source_palm):
     tool_joint = source["tool_joint"][0]
     if task.grasp_at:
         tool_joint = np.r_[task.grasp_at[0], tool_joint[1:]]
-    for _ in range(RETARGET_CLEARANCE_TRIES):
-        closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (),
-                             start=q[hj.finger], from_fit=True)[0]
-        grasp_scene_at_home(model, data, task, side, in_palm)
-        hj.set_fingers(data.qpos, closed)
-        kinematics_and_contacts(model, data)
-        depth = deepest_penetration(model, data, hand_bodies, part_bodies)
-        if depth <= PRELOAD_PENETRATION:
+    start, source_tip_dist, hold = q[hj.finger], source["tip_dist"][0, source_rows], np.zeros(len(hj.finger), bool)
+    for retry in (False, True):  # the retry with the fingers the first closing left off the part brought onto it
+        for _ in range(RETARGET_CLEARANCE_TRIES):
+            closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (), start=start, from_fit=True,
+                                 hold=hold)[0]
+            grasp_scene_at_home(model, data, task, side, in_palm)
+            hj.set_fingers(data.qpos, closed)
+            kinematics_and_contacts(model, data)
+            depth = deepest_penetration(model, data, hand_bodies, part_bodies)
+            if depth <= PRELOAD_PENETRATION:
+                break
+            in_palm[2] -= depth - SURFACE_TOLERANCE
+        off = fingers_off_part(model, data, side, part, source_tip_dist)
+        if retry or not off:
             break
-        in_palm[2] -= depth - SURFACE_TOLERANCE
-    return Grasp(in_palm, q[hj.finger])
+        for finger in {f for f, *_ in off}:
+            start = _bring_onto_part(model, data, hj, side, finger, part, start)
+            hold |= np.array([name.startswith(f"{side}_{finger}_") for name in hj.finger_names])
+        grasp_scene_at_home(model, data, task, side, in_palm)
+    check_grasp_closes(model, data, label, side, part, source_tip_dist)
+    return Grasp(in_palm, start, hold)
 
 
 def _move_fingers_out_of_parts(model, task, ref, limit):
@@ -262,7 +336,7 @@ def retarget_reference(task, hand, source):
     source_links = hands.hand_link_names(scene_spec(task, SOURCE_HAND).compile())
     model = scene_spec(task, hand).compile()
     data = mujoco.MjData(model)
-    grasps = {side: _fit_grasp(model, data, task, side, source, source_links.index(f"{side}_palm"))
+    grasps = {side: _fit_grasp(model, data, task, side, source, source_links.index(f"{side}_palm"), f"{task.name}/{hand}")
               for side in hands.SIDES}
     ref = synthesise_targets(model, task, grasps)
     _move_fingers_out_of_parts(model, task, ref, PRELOAD_PENETRATION)

@@ -29,6 +29,7 @@ class Task:
     tool_joints: Tuple[str, ...] = ()  # hinges inside an articulated tool (unactuated); motion adds tool_joint (K, R)
     grasp_at: Tuple[float, ...] = ()  # first tool joint's angles at which the right grasp is closed (interpolated)
     capture_error_scale: float = 1.0  # the demonstration recipe's error magnitudes x this (per task, chosen by measurement)
+    hand_error_scale: Dict[str, float] = field(default_factory=dict)  # per hand, a further factor on them (by measurement)
 
 
 def names():

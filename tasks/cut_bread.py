@@ -120,4 +120,7 @@ TASK = Task(
     tool_xml=TOOL_XML, object_xml=OBJECT_XML, tool_name="knife", object_name="bread",
     duration=DURATION, tool_in_palm=TOOL_IN_PALM, object_in_palm=OBJECT_IN_PALM,
     motion=sawing_motion(KNIFE_EDGE_DEPTH, KNIFE_Y_AT_CUT, CUT, LOAF_CENTRE + IDENTITY),
+    # Allegro's stiff four-finger grip holds the knife through the errors at 1 (its replay succeeds
+    # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s (docs/hands.md).
+    hand_error_scale={"allegro": 1.25},
 )

@@ -3,6 +3,7 @@
     python -m tools.replay TASK [--hand HAND] [--save F]    # a reference replayed with zero actions
     python -m tools.replay --checkpoint RUN/checkpoint.pt    # a policy beside the replay, same starts
     python -m tools.replay cut_apple --checkpoint RUN/checkpoint.pt   # ... on another task (zero-shot)
+    python -m tools.replay --floors --hands shadow,allegro --tasks cut_bread   # is each hand x task a benchmark?
 
 Builds a task's reference, replays it with zero actions from perturbed frame 0 and from random
 start frames in the batched env, and prints what a task author checks: penetration, contact
@@ -21,6 +22,12 @@ import ppo
 import tasks
 from tools import evaluate
 from env import HANDS, Env
+
+# A hand x task is a benchmark when, from perturbed frame 0, the clean reference's zero-action replay
+# follows the motion (the grasp holds the part), and the demonstration's fails, but not at once.
+FLOOR_CLEAN_SR = 0.9  # the clean replay's SR at least this
+FLOOR_DEMONSTRATION_SR = 0.10  # the demonstration replay's SR at most this
+FLOOR_DEMONSTRATION_S = 0.3  # the demonstration replay's mean episode at least this long (s): not the first check
 
 
 @torch.no_grad()
@@ -109,6 +116,41 @@ def replay_success(task, hand, reference, episodes, seed=1234):
     return float(np.mean(list(success.values())))
 
 
+def floors(task, hand, episodes=16):
+    """Zero-action replay facts of the clean and the demonstration reference from perturbed frame 0,
+    {recipe: facts}, and whether they make a benchmark; {"error": line} if a reference cannot be built."""
+    out = {}
+    try:
+        for recipe in tasks.RECIPES:
+            env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=recipe, start_perturbation=True)
+            out[recipe] = rollout_facts(env, zero_actions(env))
+    except tasks.ReferenceBuildError as e:
+        return {"error": str(e)}
+    clean, demo = out["clean"], out["demonstration"]
+    out["benchmark"] = (clean["success_frame0_perturbed"] >= FLOOR_CLEAN_SR and demo["mean_length_s"] >= FLOOR_DEMONSTRATION_S
+                        and demo["success_frame0_perturbed"] <= FLOOR_DEMONSTRATION_SR)
+    return out
+
+
+def floors_markdown(hand_names, task_names, episodes=16):
+    """The floors table (Markdown lines): per hand x task the clean and demonstration replays' SR and
+    mean episode length from perturbed frame 0, their failure causes, and whether it is a benchmark."""
+    lines = [f"| hand | task | clean SR (>= {FLOOR_CLEAN_SR}) | demonstration SR (<= {FLOOR_DEMONSTRATION_SR}) | "
+             f"demonstration mean length s (>= {FLOOR_DEMONSTRATION_S}) | clean / demonstration failures | benchmark |",
+             "|---|---|---|---|---|---|---|"]
+    for hand in hand_names:
+        for name in task_names:
+            f = floors(name, hand, episodes)
+            if "error" in f:
+                lines.append(f"| {hand} | {name} | - | - | - | does not build: {f['error']} | no |")
+                continue
+            clean, demo = f["clean"], f["demonstration"]
+            causes = " / ".join(", ".join(f"{k} {v}" for k, v in r["failure_causes"].items()) or "-" for r in (clean, demo))
+            lines.append(f"| {hand} | {name} | {clean['success_frame0_perturbed']:.2f} | {demo['success_frame0_perturbed']:.2f} | "
+                         f"{demo['mean_length_s']:.2f} | {causes} | {'yes' if f['benchmark'] else 'no'} |")
+    return lines
+
+
 def main(argv=None):
     """The command line of `python -m tools.replay TASK`."""
     parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
@@ -118,10 +160,20 @@ def main(argv=None):
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
     parser.add_argument("--save", default="", help="also write the reference to this .npz (the file schema)")
     parser.add_argument("--checkpoint", default="", help="report this checkpoint's policy beside the replay instead (its hand and reference; on TASK if given)")
+    parser.add_argument("--floors", action="store_true", help="the floors table of --hands x --tasks (is each a benchmark?)")
+    parser.add_argument("--hands", default="shadow,allegro,inspire", help="hands of --floors, comma-separated")
+    parser.add_argument("--tasks", default="cut_bread,scoop_bowl", help="tasks of --floors, comma-separated")
     cli = parser.parse_args(argv)
-    if not cli.task and not cli.checkpoint:
-        parser.error("give a TASK or --checkpoint RUN/checkpoint.pt")
+    if not cli.task and not cli.checkpoint and not cli.floors:
+        parser.error("give a TASK, --checkpoint RUN/checkpoint.pt or --floors")
     try:
+        if cli.floors:
+            hand_names, task_names = cli.hands.split(","), cli.tasks.split(",")
+            for value, valid, kind in [(h, HANDS, "hand") for h in hand_names] + [(t, tasks.names(), "task") for t in task_names]:
+                if value not in valid:
+                    parser.error(f"unknown {kind} '{value}'; valid: {', '.join(valid)}")
+            print("\n".join(floors_markdown(hand_names, task_names, cli.episodes)))
+            return
         if cli.checkpoint:
             report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task)
             for key in report["policy"]:
@@ -133,7 +185,7 @@ def main(argv=None):
             task = tasks.get(cli.task)
             tasks.save_reference_file(cli.save, task, cli.hand, tasks.load_reference(task, cli.hand, cli.reference))
             print(f"reference written to {cli.save}")
-    except (ValueError, ppo.UsageError) as e:
+    except (ValueError, ppo.UsageError, tasks.ReferenceBuildError) as e:
         parser.exit(2, f"error: {e}\n")
 
 
