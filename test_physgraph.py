@@ -1344,6 +1344,7 @@ def test_every_task_builds_its_scene_and_graph_for_every_hand(hand):
 
 
 RETARGET_TIP_TOLERANCE = 0.04  # m: mean fingertip distance to ArtiMANO's over the reference
+BENCHMARK_CELLS = [("shadow", "cut_bread"), ("allegro", "cut_bread")]  # hand x task: docs/hands.md's benchmark table
 
 
 def test_retargeted_true_grasp_has_its_fingers_moved_out_of_the_parts():
@@ -1415,6 +1416,32 @@ def test_a_grasp_whose_finger_never_reaches_the_part_fails_at_build_time():
     hj.set_fingers(data.qpos, clean["contact_ctrl"][0, hj.ctrl[hj.finger]])
     tasks._scene.kinematics_and_contacts(model, data)
     tasks._reference.check_grasp_closes(model, data, "cut_bread/artimano", "rh", "knife", clean["tip_dist"][0, :5])
+
+
+def test_a_finger_out_of_the_fits_reach_is_placed_onto_the_part():
+    """On spread_bread the fingertip fit leaves Inspire's thumb 16 mm off the spoon (ArtiMANO's thumb
+    tip is out of its reach); the retargeting places it onto the spoon and holds it there while the
+    other fingers close: in the true grasp (targets without the pre-load) at frame 0 every finger of
+    ArtiMANO's grasp touches its part, on both hands."""
+    task = tasks.get("spread_bread")
+    ref, source = tasks.load_reference(task, "inspire", "clean"), tasks.load_reference(task, "artimano", "clean")
+    model = tasks.scene_spec(task, "inspire").compile()
+    data, hjs = mujoco.MjData(model), [hands.hand_joints(model, s) for s in hands.SIDES]
+    data.qpos[:] = tasks.scene_qpos(model, hjs, task, {**ref, "ctrl": ref["contact_ctrl"]}, 0)
+    mujoco.mj_kinematics(model, data)
+    for side, part in zip(hands.SIDES, (task.tool_name, task.object_name)):
+        rows = retarget.matched_fingertips(hjs[hands.SIDES.index(side)], side)[1]
+        assert tasks._reference.fingers_off_part(model, data, side, part, source["tip_dist"][0, rows]) == []
+
+
+@pytest.mark.parametrize("hand, name", BENCHMARK_CELLS)
+def test_the_benchmark_hands_hold_their_floors(hand, name):
+    """On each hand x task of docs/hands.md's benchmark table, from perturbed frame 0 (16 episodes): the
+    clean reference's replay follows the motion, the demonstration's fails but not at the first check."""
+    f = replay_tool.floors(name, hand, episodes=16)
+    assert f["clean"]["success_frame0_perturbed"] >= replay_tool.FLOOR_CLEAN_SR
+    assert f["demonstration"]["success_frame0_perturbed"] <= replay_tool.FLOOR_DEMONSTRATION_SR
+    assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
 
 
 def test_a_reference_that_cannot_be_built_is_one_line_and_exit_2(monkeypatch, capfd, tmp_path):

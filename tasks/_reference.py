@@ -100,7 +100,8 @@ def synthesise_targets(model, task, grasps):
                                          from_fit=grasp.start is not None, hold=grasp.hold)
         contact_ctrl[:, hj.ctrl[hj.wrist]] = ctrl[:, hj.ctrl[hj.wrist]]
         contact_ctrl[:, hj.ctrl[hj.finger]] = np.clip(grip, hj.lower[hj.finger], hj.upper[hj.finger])
-        preload.append(_add_preload(model, hjs, task, {**ref, "ctrl": ctrl}, side, grip, squeezes))
+        add_preload = _add_preload if grasp.start is None else _add_preload_per_finger   # a retargeted grasp: per finger
+        preload.append(add_preload(model, hjs, task, {**ref, "ctrl": ctrl}, side, grip, squeezes))
     ref["ctrl"], ref["contact_ctrl"] = ctrl, contact_ctrl  # with and without the pre-load
     ref["preload"] = np.array(preload)
     return ref
@@ -124,6 +125,35 @@ def _add_preload(model, hjs, task, ref, side, grip, squeezes):
         if deepest <= PRELOAD_PENETRATION:
             break
     return squeeze
+
+
+def _add_preload_per_finger(model, hjs, task, ref, side, grip, squeezes):
+    """_add_preload finger by finger, for a retargeted grasp: each finger's squeezing joints get the
+    largest squeeze of PRELOAD_CHOICES that keeps that finger's own links within PRELOAD_PENETRATION
+    (one long finger on a blade, Inspire's thumb on cut_bread, would otherwise leave the whole hand
+    without any); returns the mean squeeze (rad) of the fingers that squeeze."""
+    hj = hjs[hands.SIDES.index(side)]
+    data = mujoco.MjData(model)
+    part_bodies = hands.subtree_bodies(model, held_part(task, side)[0])
+    ref["ctrl"][:, hj.ctrl[hj.finger]] = np.clip(grip, hj.lower[hj.finger], hj.upper[hj.finger])
+    chosen = []
+    for finger in hj.fingers:
+        joints = np.array([n.startswith(f"{side}_{finger}_") for n in hj.finger_names]) & squeezes
+        if not joints.any():
+            continue
+        links = {model.body(n).id for n in hands.hand_link_names(model) if n.startswith(f"{side}_{finger}")}
+        for squeeze in PRELOAD_CHOICES:
+            ref["ctrl"][:, hj.ctrl[hj.finger][joints]] = np.clip(grip[:, joints] + squeeze, hj.lower[hj.finger][joints],
+                                                                  hj.upper[hj.finger][joints])
+            deepest = 0.0
+            for frame in range(0, len(grip), PRELOAD_CHECK_EVERY):
+                data.qpos[:] = scene_qpos(model, hjs, task, ref, frame)
+                kinematics_and_contacts(model, data)
+                deepest = max(deepest, deepest_penetration(model, data, links, part_bodies))
+            if deepest <= PRELOAD_PENETRATION:
+                break
+        chosen.append(squeeze)
+    return float(np.mean(chosen)) if chosen else 0.0
 
 
 def reference_kinematics(model, task, ref, label, check=True):

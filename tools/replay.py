@@ -64,9 +64,14 @@ def rollout_facts(env, act):
         "mean_length_s": float(length.mean() / tasks.FPS), "E_t_cm": float(part_err_cm.mean()),
         "first_contact_s": float(contact_frames[0] / tasks.FPS) if len(contact_frames) else None,
         "contact_share": float(touching[1:].sum() / max(1, (~np.isnan(part_err[1:])).sum())),
-        "tool_err_cm_at_1s_2s": [float(np.nanmean(part_err[min(int(s * tasks.FPS), K - 1)]) * 100) for s in (1, 2)],
+        "tool_err_cm_at_1s_2s": [_mean_cm(part_err[min(int(s * tasks.FPS), K - 1)]) for s in (1, 2)],
         "failure_causes": {k: v for k, v in causes.items() if v}, "diverged": env.diverged_total,
     }
+
+
+def _mean_cm(errors):
+    """Mean (cm) of the errors (m) of the episodes still running; None when none is."""
+    return float(np.nanmean(errors)) * 100 if np.isfinite(errors).any() else None
 
 
 def zero_actions(env):
