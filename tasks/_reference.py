@@ -55,6 +55,7 @@ PRELOAD_CHECK_EVERY = 10  # frames between the pre-load's penetration checks
 RETARGET_CLEARANCE_TRIES = 4  # times the part may move out along the palm normal to fit the grasp
 SOURCE_TOUCH = 0.0  # m: a source fingertip this near its part at frame 0 is in the grasp (its finger must close on it)
 CLOSED_REACH = 0.001  # m: after closing, a finger in the grasp has a link at most this far from the part
+RETARGET_SHIFT_TRIES = 3  # times the part may shift in the palm towards a finger of the grasp that misses it
 REACH_SAMPLES = 400  # joint samples searched for a touching pose of a finger the fit leaves off the part
 
 
@@ -217,11 +218,17 @@ def demonstration_reference(task, hand, clean, errors=DEMONSTRATION_ERRORS):
 # Retargeting: the source hand's reference of a task mapped onto another hand
 
 def _finger_gap(model, data, side, finger, part_geoms):
-    """(m, link name): the nearest link of side's finger to the part's geoms in data, and its distance."""
-    links = [n for n in hands.hand_link_names(model) if n.startswith(f"{side}_{finger}")]
-    gaps = [(min(mujoco.mj_geomDistance(model, data, g, pg, 0.1, None) for pg in part_geoms), n)
-            for n in links for g in range(model.body(n).geomadr[0], model.body(n).geomadr[0] + model.body(n).geomnum[0])]
-    return min(gaps)
+    """(m, link name, (3,) m): the nearest link of side's finger to the part's geoms in data, its
+    distance, and the vector from the part's nearest point to the link's (world frame)."""
+    fromto, best = np.zeros(6), (np.inf, "", np.zeros(3))
+    for name in [n for n in hands.hand_link_names(model) if n.startswith(f"{side}_{finger}")]:
+        first = model.body(name).geomadr[0]
+        for g in range(first, first + model.body(name).geomnum[0]):
+            for pg in part_geoms:
+                gap = mujoco.mj_geomDistance(model, data, g, pg, 0.1, fromto)
+                if gap < best[0]:
+                    best = (gap, name, fromto[:3] - fromto[3:])
+    return best
 
 
 def _part_geoms(model, part):
@@ -229,22 +236,22 @@ def _part_geoms(model, part):
 
 
 def fingers_off_part(model, data, side, part, source_tip_dist):
-    """[(finger, source finger, gap m, nearest link)] of side's fingers whose source fingertip touches the
+    """[(finger, source finger, gap m, nearest link, (3,) part-to-link vector)] of side's fingers whose source fingertip touches the
     part (source_tip_dist (F,) of this hand's matched fingers, m) but which have no link within
     CLOSED_REACH of it in data (at a closed grasp)."""
     part_geoms = _part_geoms(model, part)
     off = []
     for (finger, source_finger), dist in zip(matched_fingertips(hands.hand_joints(model, side), side)[0], source_tip_dist):
-        gap, link = _finger_gap(model, data, side, finger, part_geoms)
+        gap, link, towards = _finger_gap(model, data, side, finger, part_geoms)
         if dist <= SOURCE_TOUCH and gap > CLOSED_REACH:
-            off.append((finger, source_finger, gap, link))
+            off.append((finger, source_finger, gap, link, towards))
     return off
 
 
 def check_grasp_closes(model, data, label, side, part, source_tip_dist):
     """ReferenceBuildError naming label (task/hand), side, finger and its nearest link if fingers_off_part
     finds a finger of the source's grasp off the part with data at the closed grasp."""
-    for finger, source_finger, gap, link in fingers_off_part(model, data, side, part, source_tip_dist)[:1]:
+    for finger, source_finger, gap, link, _ in fingers_off_part(model, data, side, part, source_tip_dist)[:1]:
         raise ReferenceBuildError(f"grasp of {label}, {side}: closing never brings {side}_{finger} onto the {part} "
                                   f"(its nearest link {link} stays {1000 * gap:.1f} mm off; {SOURCE_HAND}'s "
                                   f"{source_finger} fingertip touches it)")
@@ -269,12 +276,44 @@ def _bring_onto_part(model, data, hj, side, finger, part, q):
     return best
 
 
+def _close_from_fit(model, data, task, side, in_palm, fit, tool_joint, source_tip_dist):
+    """The grasp closed from the fingertip fit fit (G,) with the part at in_palm (7,): the part moved
+    out along the palm normal while the closed grasp sits inside it, then the fingers of the source's
+    grasp that it leaves off the part brought onto it and held, and closed again. Returns the closing's
+    start (G,), hold (G,) bool, the part's pose in the palm and fingers_off_part of the result (data
+    at it)."""
+    hj = hands.hand_joints(model, side)
+    part = held_part(task, side)[0]
+    hand_bodies, part_bodies = hands.subtree_bodies(model, f"{side}_palm"), hands.subtree_bodies(model, part)
+    start, hold, in_palm = fit.copy(), np.zeros(len(fit), bool), np.array(in_palm, float)
+    for retry in (False, True):
+        for _ in range(RETARGET_CLEARANCE_TRIES):
+            closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (), start=start, from_fit=True,
+                                 hold=hold)[0]
+            grasp_scene_at_home(model, data, task, side, in_palm)
+            hj.set_fingers(data.qpos, closed)
+            kinematics_and_contacts(model, data)
+            depth = deepest_penetration(model, data, hand_bodies, part_bodies)
+            if depth <= PRELOAD_PENETRATION:
+                break
+            in_palm[2] -= depth - SURFACE_TOLERANCE
+        off = fingers_off_part(model, data, side, part, source_tip_dist)
+        if retry or not off:
+            return start, hold, in_palm, off
+        for finger in {o[0] for o in off}:
+            start = _bring_onto_part(model, data, hj, side, finger, part, start)
+            hold |= np.array([name.startswith(f"{side}_{finger}_") for name in hj.finger_names])
+        grasp_scene_at_home(model, data, task, side, in_palm)
+
+
 def _fit_grasp(model, data, task, side, source, source_palm, label):
     """side's Grasp for this hand from the source reference at frame 0: the fingertips fitted to
     the source's in the palm frame, and the part moved out along the palm normal (-z) until the
     grasp closed from that fit no longer sits inside it (a thicker palm, a thumb base under it);
     a finger of the source's grasp that this closing leaves off the part is brought onto it
-    (`_bring_onto_part`) and the grasp closed again. ReferenceBuildError if one still misses it."""
+    (`_bring_onto_part`) and the grasp closed again (`_close_from_fit`); if one still misses it, the
+    part shifts in the palm towards it, up to RETARGET_SHIFT_TRIES times. ReferenceBuildError if it
+    still misses then."""
     hj = hands.hand_joints(model, side)
     part, in_palm, _ = held_part(task, side)
     pairs, source_rows = matched_fingertips(hj, side)
@@ -288,29 +327,15 @@ def _fit_grasp(model, data, task, side, source, source_palm, label):
     data.qpos[tool_joint_adr(model, task)[0]] = source["tool_joint"][0]
     q = np.clip(np.zeros(len(hj.names)), hj.lower, hj.upper)
     q = fit_fingertips(model, data, hj, [model.site(f"{side}_{f}_tip").id for f, _ in pairs], targets, q)
-    hand_bodies, part_bodies = hands.subtree_bodies(model, f"{side}_palm"), hands.subtree_bodies(model, part)
     tool_joint = source["tool_joint"][0]
     if task.grasp_at:
         tool_joint = np.r_[task.grasp_at[0], tool_joint[1:]]
-    start, source_tip_dist, hold = q[hj.finger], source["tip_dist"][0, source_rows], np.zeros(len(hj.finger), bool)
-    for retry in (False, True):  # the retry with the fingers the first closing left off the part brought onto it
-        for _ in range(RETARGET_CLEARANCE_TRIES):
-            closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (), start=start, from_fit=True,
-                                 hold=hold)[0]
-            grasp_scene_at_home(model, data, task, side, in_palm)
-            hj.set_fingers(data.qpos, closed)
-            kinematics_and_contacts(model, data)
-            depth = deepest_penetration(model, data, hand_bodies, part_bodies)
-            if depth <= PRELOAD_PENETRATION:
-                break
-            in_palm[2] -= depth - SURFACE_TOLERANCE
-        off = fingers_off_part(model, data, side, part, source_tip_dist)
-        if retry or not off:
+    source_tip_dist, fit = source["tip_dist"][0, source_rows], q[hj.finger]
+    for _ in range(RETARGET_SHIFT_TRIES + 1):
+        start, hold, in_palm, off = _close_from_fit(model, data, task, side, in_palm, fit, tool_joint, source_tip_dist)
+        if not off:
             break
-        for finger in {f for f, *_ in off}:
-            start = _bring_onto_part(model, data, hj, side, finger, part, start)
-            hold |= np.array([name.startswith(f"{side}_{finger}_") for name in hj.finger_names])
-        grasp_scene_at_home(model, data, task, side, in_palm)
+        in_palm[:3] += max(off, key=lambda o: o[2])[4]  # the part towards the finger furthest off (palm axes = world axes here)
     check_grasp_closes(model, data, label, side, part, source_tip_dist)
     return Grasp(in_palm, start, hold)
 
