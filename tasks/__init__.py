@@ -9,9 +9,11 @@ tool and object world poses at 60 Hz.
     task = tasks.get("spread_bread")   # unknown names raise ValueError listing the valid ones
     ref = tasks.load_reference(task, "artimano")   # the demonstration reference, cached in .cache/
     ref = tasks.load_reference(task, "artimano", "clean")   # the clean one (recipe names: tasks.RECIPES)
+    task = tasks.get("cut_bread", "tool_scale=0.8,object_scale=1.25")   # a variant: other geometry, same errors
 
 The modules starting with `_` are not tasks. `_task.py` is the registry (`Task`, `FPS`, `names`,
-`get`, `smoothstep`); the others turn a task into a reference, in this order:
+`get`, `smoothstep`) and the variants (`variant_parameters`, `parse_variant`: a task file's
+`variant(**scales)` and every task's ERROR_SEED); the others turn a task into a reference, in this order:
   _scene.py           the scene MJCF (table, both hands from hands/, tool, object), its qpos at a
                       reference frame (and perturbed, for evaluation starts), kinematic contact checks
   _grasp.py           closing a hand's fingers onto its part in simulation, backing off onto the surface
@@ -34,7 +36,8 @@ from hands.rotation import (euler_xyz, euler_xyz_to_quat, mat_to_quat, norm3, qu
                             quat_conj, quat_mul, quat_to_mat, rot6, rot_angle, rotate, rotvec, rotvec_to_mat,
                             rotvec_to_quat)
 
-from tasks._task import FPS, Task, get, names, smoothstep  # noqa: F401  (the registry: a leaf module)
+from tasks._task import (ERROR_SEED, FPS, VARIANT_MARK, Task, geometry_name, get, names, parse_variant,  # noqa: F401
+                         smoothstep, variant_parameters)  # the registry: a leaf module
 from tasks._scene import (HAND_HOME, PHYSICS_DT, SUBSTEPS, deepest_penetration, part_qpos_adr,  # noqa: F401
                           parts_near_table, perturbed_start, scene_qpos, scene_spec, tool_joint_adr)
 from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, demonstration_errors,  # noqa: F401

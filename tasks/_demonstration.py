@@ -24,7 +24,8 @@ Data flow (`demonstration_reference`), from the clean recipe's intermediate resu
    (`penetration_report`) instead of checked.
 Deterministic from the task's name: the noise comes from numpy's legacy RandomState (its stream is
 frozen across numpy versions) seeded by a CRC32 of the task name (wrists: the same capture for
-every hand) and of task and hand (fingers: the hand's own joints).
+every hand) and of task and hand (fingers: the hand's own joints). The name is `task.capture` where
+set: a variant of a task (tasks/_task.py) keeps its task's errors, or another capture's with error_seed.
 
 Where the magnitudes come from (facts; numbers are quoted only where a source gives them):
 - Paper Table I (ArtiMANO): E_t 0.69-6.78 cm, E_j 1.54-3.65 cm, E_ft 1.42-4.33 cm across methods;
@@ -99,15 +100,16 @@ def smooth_noise(rng, frames, channels, sigma_frames):
 
 def demonstration_errors(model, task, hand, frames, errors=DEMONSTRATION_ERRORS):
     """The errors added to a clean reference: {side: (wrist position (K, 3), wrist rotation
-    vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from task (and hand),
-    at `errors` times the task's capture_error_scale."""
+    vector (K, 3), finger joints (K, G) noise plus offset)}, deterministic from the task's capture
+    name (and hand), at `errors` times the task's capture_error_scale."""
     errors = errors.scaled(task.capture_error_scale)
     sigma = errors.smoothing * FPS
+    capture = task.capture or task.name
     out = {}
     for side in hands.SIDES:
         G = len(hands.hand_joints(model, side).finger)
-        wrist_rng = np.random.RandomState(_seed(task.name, side))
-        finger_rng = np.random.RandomState(_seed(task.name, hand, side))
+        wrist_rng = np.random.RandomState(_seed(capture, side))
+        finger_rng = np.random.RandomState(_seed(capture, hand, side))
         wrist = smooth_noise(wrist_rng, frames, 6, sigma)
         offset = errors.finger_offset * finger_rng.standard_normal(G)
         fingers = errors.finger * smooth_noise(finger_rng, frames, G, sigma) + offset

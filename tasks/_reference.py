@@ -28,6 +28,7 @@ reference is cached in .cache/ under a hash of its inputs (`_cache_path`).
 """
 import hashlib
 import os
+import re
 from dataclasses import dataclass
 from typing import Optional
 
@@ -40,7 +41,7 @@ from tasks._demonstration import DEMONSTRATION_ERRORS, demonstration_targets
 from tasks._grasp import SURFACE_TOLERANCE, back_off, close_grasp, grasp_per_frame, grasp_scene_at_home, held_part
 from tasks._scene import (HAND_HOME, deepest_geom_pair, deepest_penetration, kinematics_and_contacts,
                           palm_pose_from_part, scene_qpos, scene_spec, tool_joint_adr, wrist_ctrl)
-from tasks._task import FPS
+from tasks._task import FPS, geometry_name
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CACHE_DIR = os.path.join(ROOT, ".cache")
@@ -279,10 +280,11 @@ def retarget_reference(task, hand, source):
 # The cache
 
 def _cache_path(task, hand, recipe):
-    """.cache/<task>_<hand>_<recipe>_<hash>.npz; the hash covers every input of the reference: the
-    code of tasks/ and hands/ (the task, the recipes, the hand builders), the hand files of this
-    hand and the source hand, the MuJoCo version (contacts and kinematics), REFERENCE_VERSION and
-    the recipe's name."""
+    """.cache/<task>_<hand>_<recipe>_<hash>.npz (<task>: a variant's name, e.g. cut_bread@tool_scale=0.8,
+    without its error_seed for the clean recipe, which does not depend on it); the hash covers every
+    input of the reference: the code of tasks/ and hands/ (the task, the recipes, the hand builders),
+    the hand files of this hand and the source hand, the MuJoCo version (contacts and kinematics),
+    REFERENCE_VERSION and the recipe's name."""
     key = hashlib.sha1()
     code = [os.path.join(ROOT, folder, f) for folder in ("tasks", "hands")
             for f in sorted(os.listdir(os.path.join(ROOT, folder))) if f.endswith(".py")]  # tasks import each other
@@ -291,7 +293,14 @@ def _cache_path(task, hand, recipe):
         with open(path, "rb") as f:
             key.update(f.read())
     key.update(f"{REFERENCE_VERSION} mujoco {mujoco.__version__} {recipe}".encode())
-    return os.path.join(CACHE_DIR, f"{task.name}_{hand}_{recipe}_{key.hexdigest()[:12]}.npz")
+    name = geometry_name(task.name) if recipe == "clean" else task.name
+    return os.path.join(CACHE_DIR, f"{_file_safe(name)}_{hand}_{recipe}_{key.hexdigest()[:12]}.npz")
+
+
+def _file_safe(name):
+    """A task's name for a file name: a variant's '@', '=', ',' and '.' stay, anything else but letters,
+    digits, '_', '+' and '-' (a '/', a space) becomes '_'."""
+    return re.sub(r"[^A-Za-z0-9_.,=@+-]", "_", name)
 
 
 def load_reference(task, hand, recipe="demonstration"):

@@ -8,6 +8,12 @@ nothing is actually cut), then lifts off. Speeds stay under 2.5 mm per frame.
 
 The motion recipe is `sawing_motion`, parametrised by the knife and the cut geometry, so that the
 zero-shot variant cut_apple reuses it with a fruit knife and an apple.
+
+Variants (`variant(tool_scale, object_scale)`, tasks.get("cut_bread", "tool_scale=0.8")): the knife
+and the loaf each scaled uniformly, masses with their volume (scale**3: the same materials), and
+what follows from their sizes recomputed: the cut point (the slice scales with the loaf), the edge
+depth, the blade point over the cut, each part's pose in its palm, and the left hand's reach (its
+fingertips stay 3 cm short of the blade). Hover, press depth, stroke amplitude and timing stay.
 """
 import numpy as np
 
@@ -83,8 +89,7 @@ def knife_xml(name, handle_half, blade_y, blade_half_x, spine, edge_depth, handl
 
 
 # 80 g in all, light for a kitchen knife so that the weak fingers can hold it level.
-TOOL_XML = knife_xml("knife", KNIFE_HANDLE_HALF, KNIFE_BLADE_Y, KNIFE_BLADE_HALF_X, KNIFE_SPINE,
-                     KNIFE_EDGE_DEPTH, handle_mass=0.04, blade_mass=0.04)
+KNIFE_HANDLE_MASS, KNIFE_BLADE_MASS = 0.04, 0.04
 
 
 def handle_in_palm(handle_half):
@@ -96,28 +101,43 @@ def handle_in_palm(handle_half):
 # The loaf rests on the table, long side along x; the knife cuts a 3 cm slice off its +x end,
 # the blade across the loaf (along y) so that the strokes run across it.
 LOAF_HALF = (0.12, 0.06, 0.045)
-LOAF_CENTRE = (0.0, 0.04, LOAF_HALF[2])  # resting on the table
-LOAF_TOP = 2 * LOAF_HALF[2]
+LOAF_XY = (0.0, 0.04)  # where the loaf's centre stands on the table
+LOAF_MASS = 0.25
 SLICE = 0.03
-CUT = (LOAF_CENTRE[0] + LOAF_HALF[0] - SLICE, LOAF_CENTRE[1], LOAF_TOP)
 # The blade's middle (knife y 0.15) is over the loaf's middle: over a whole stroke the blade
 # spans the loaf's width, and the right hand stays 5 cm clear of the loaf's near side.
 KNIFE_Y_AT_CUT = 0.15
-OBJECT_XML = f"""
-<mujoco><worldbody><body name="bread">
-  <geom name="bread_loaf" type="box" size="{' '.join(map(str, LOAF_HALF))}" mass="0.25"/>
-</body></worldbody></mujoco>"""
-
-TOOL_IN_PALM = handle_in_palm(KNIFE_HANDLE_HALF)
 # The left palm rests flat on the loaf's -x half, centred across it (0.5 mm of contact so that it
-# presses); the loaf centre is 12 cm ahead of the wrist, so the fingertips (18 cm ahead of the
-# wrist) end 3 cm short of the blade.
-OBJECT_IN_PALM = (0.12, 0.0, -(0.012 - 0.0005) - LOAF_HALF[2]) + IDENTITY
+# presses); the fingertips, FINGERTIP_REACH ahead of the wrist, end BLADE_CLEARANCE short of the
+# blade (the loaf centre 12 cm ahead of the wrist).
+FINGERTIP_REACH, BLADE_CLEARANCE = 0.18, 0.03
 
-TASK = Task(
-    name="cut_bread",
-    description="kitchen knife in the right hand saws on a bread loaf steadied by the left hand",
-    tool_xml=TOOL_XML, object_xml=OBJECT_XML, tool_name="knife", object_name="bread",
-    duration=DURATION, tool_in_palm=TOOL_IN_PALM, object_in_palm=OBJECT_IN_PALM,
-    motion=sawing_motion(KNIFE_EDGE_DEPTH, KNIFE_Y_AT_CUT, CUT, LOAF_CENTRE + IDENTITY),
-)
+
+def variant(tool_scale=1.0, object_scale=1.0):
+    """cut_bread with the knife scaled by tool_scale and the loaf by object_scale (see the module
+    docstring); at 1, 1 the task itself."""
+    t, o = tool_scale, object_scale
+    handle_half = tuple(t * v for v in KNIFE_HANDLE_HALF)
+    edge_depth = t * KNIFE_EDGE_DEPTH
+    tool_xml = knife_xml("knife", handle_half, tuple(t * v for v in KNIFE_BLADE_Y), t * KNIFE_BLADE_HALF_X,
+                         t * KNIFE_SPINE, edge_depth, handle_mass=KNIFE_HANDLE_MASS * t ** 3,
+                         blade_mass=KNIFE_BLADE_MASS * t ** 3)
+    loaf_half = tuple(o * v for v in LOAF_HALF)
+    loaf_centre = LOAF_XY + (loaf_half[2],)  # resting on the table
+    cut = (loaf_centre[0] + loaf_half[0] - o * SLICE, loaf_centre[1], 2 * loaf_half[2])
+    object_xml = f"""
+<mujoco><worldbody><body name="bread">
+  <geom name="bread_loaf" type="box" size="{' '.join(map(str, loaf_half))}" mass="{LOAF_MASS * o ** 3}"/>
+</body></worldbody></mujoco>"""
+    loaf_in_palm_x = FINGERTIP_REACH + BLADE_CLEARANCE - (cut[0] - loaf_centre[0])
+    return Task(
+        name="cut_bread",
+        description="kitchen knife in the right hand saws on a bread loaf steadied by the left hand",
+        tool_xml=tool_xml, object_xml=object_xml, tool_name="knife", object_name="bread",
+        duration=DURATION, tool_in_palm=handle_in_palm(handle_half),
+        object_in_palm=(loaf_in_palm_x, 0.0, -(0.012 - 0.0005) - loaf_half[2]) + IDENTITY,
+        motion=sawing_motion(edge_depth, t * KNIFE_Y_AT_CUT, cut, loaf_centre + IDENTITY),
+    )
+
+
+TASK = variant()

@@ -8,10 +8,20 @@ Motion (6.8 s): the spoon hovers 1.2 cm above the bowl's floor, comes down onto 
 tip-up, as a real scoop digs in and then lifts its load; then it lifts out 3 cm, drifting back,
 and returns tip-down for the next scoop. The bowl rests on the table and does not move. Speeds
 stay under 2.5 mm per frame.
+
+Variants (`variant(tool_scale, object_scale)`, tasks.get("scoop_bowl", "object_scale=0.8")): the
+spoon and the bowl each scaled uniformly, masses with their volume (scale**3: the same materials),
+and what follows from their sizes recomputed: the spoon's contact point on the floor (its bowl's
+lowest point) and the floor's height, the ends of each sweep (each keeps its clearance to the wall,
+the wall taken as a plane flaring out, `sweep_ends`), the handle's pose in the right palm and the
+left palm's place on the rim. Hover and lift heights, press depth, pitches, the scoops' sideways
+offsets and the timing stay. A spoon too long for the floor to sweep is a ValueError.
 """
+from dataclasses import dataclass
+
 import numpy as np
 
-from tasks import Task, quat_axis_angle, quat_conj, quat_mul, rotate, smoothstep
+from tasks import Task, quat_axis_angle, quat_conj, quat_mul, quat_to_mat, rotate, smoothstep
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 X_AXIS, Z_AXIS = (1.0, 0.0, 0.0), (0.0, 0.0, 1.0)
@@ -31,22 +41,43 @@ def _fmt(values):
 HOLD_PITCH = np.deg2rad(30.0)
 HANDLE_HALF = (0.011, 0.07, 0.006)  # 2.2 cm wide, 14 cm long, 1.2 cm thick
 HANDLE_CENTRE = (0.0, 0.02, 0.0)  # from 5 cm behind the grip to 9 cm in front of it
-HANDLE_END = HANDLE_CENTRE[1] + HANDLE_HALF[1]
 SPOON_BOWL_CENTRE = np.array([0.0, 0.175, -0.04])
 SPOON_BOWL_HALF = np.array([0.02, 0.03, 0.006])  # a soup spoon: 4 cm x 6 cm, 1.2 cm deep
 SPOON_BOWL_QUAT = quat_axis_angle(X_AXIS, HOLD_PITCH)
 # The neck meets the bowl near its back rim, on top, so that it stays off the floor when the
 # spoon pitches tip-up and the bowl's back becomes its lowest part.
-NECK_END = SPOON_BOWL_CENTRE + rotate(SPOON_BOWL_QUAT, np.array([0.0, -0.022, 0.004]))
+NECK_IN_SPOON_BOWL = np.array([0.0, -0.022, 0.004])  # in the spoon bowl's frame
 NECK_RADIUS = 0.004
-TOOL_XML = f"""
+HANDLE_MASS, NECK_MASS, SPOON_BOWL_MASS = 0.035, 0.01, 0.015
+
+
+@dataclass(frozen=True)
+class Spoon:
+    """The spoon at a scale: its MJCF and the sizes the motion and the grasp need (m, spoon frame)."""
+    xml: str  # MJCF of the spoon body
+    handle_half: tuple  # (3,) the handle box's half sizes
+    bowl_centre: np.ndarray  # (3,) the spoon bowl's centre
+    bowl_half: np.ndarray  # (3,) the spoon bowl's semi-axes
+
+
+def make_spoon(scale=1.0):
+    """The spoon scaled uniformly by `scale`, its masses by scale**3."""
+    handle_half = tuple(scale * v for v in HANDLE_HALF)
+    handle_centre = tuple(scale * v for v in HANDLE_CENTRE)
+    handle_end = handle_centre[1] + handle_half[1]
+    bowl_centre, bowl_half = scale * SPOON_BOWL_CENTRE, scale * SPOON_BOWL_HALF
+    neck_end = bowl_centre + rotate(SPOON_BOWL_QUAT, scale * NECK_IN_SPOON_BOWL)
+    handle_mass, neck_mass, bowl_mass = (mass * scale ** 3 for mass in (HANDLE_MASS, NECK_MASS, SPOON_BOWL_MASS))
+    xml = f"""
 <mujoco><worldbody><body name="spoon">
-  <geom name="spoon_handle" type="box" pos="{_fmt(HANDLE_CENTRE)}" size="{_fmt(HANDLE_HALF)}" mass="0.035"/>
-  <geom name="spoon_neck" type="capsule" fromto="0 {HANDLE_END:.6g} 0 {_fmt(NECK_END)}"
-        size="{NECK_RADIUS}" mass="0.01"/>
-  <geom name="spoon_bowl" type="ellipsoid" pos="{_fmt(SPOON_BOWL_CENTRE)}" quat="{_fmt(SPOON_BOWL_QUAT)}"
-        size="{_fmt(SPOON_BOWL_HALF)}" mass="0.015"/>
+  <geom name="spoon_handle" type="box" pos="{_fmt(handle_centre)}" size="{_fmt(handle_half)}" mass="{handle_mass}"/>
+  <geom name="spoon_neck" type="capsule" fromto="0 {handle_end:.6g} 0 {_fmt(neck_end)}"
+        size="{scale * NECK_RADIUS}" mass="{neck_mass}"/>
+  <geom name="spoon_bowl" type="ellipsoid" pos="{_fmt(bowl_centre)}" quat="{_fmt(SPOON_BOWL_QUAT)}"
+        size="{_fmt(bowl_half)}" mass="{bowl_mass}"/>
 </body></worldbody></mujoco>"""
+    return Spoon(xml, handle_half, bowl_centre, bowl_half)
+
 
 # Bowl, in its own frame (origin at the centre of its foot, on the table): a flat cylindrical
 # floor and a ring of WALL_COUNT boxes that flare outward by WALL_FLARE, like a serving bowl
@@ -54,49 +85,65 @@ TOOL_XML = f"""
 # meeting the walls). Each wall box's lowest edge rests on the table beside the floor, as a
 # bowl's foot ring does.
 FLOOR_RADIUS, FLOOR_HALF_HEIGHT = 0.06, 0.004
-FLOOR_TOP = 2 * FLOOR_HALF_HEIGHT
 WALL_COUNT = 14
 WALL_FLARE = np.deg2rad(30.0)  # walls lean outward by this much from vertical
 WALL_BASE_RADIUS = 0.06  # wall mid-thickness meets the table at this radius (m)
 WALL_HALF_THICKNESS, WALL_HALF_LENGTH = 0.003, 0.033  # slanted length 6.6 cm: 5.8 cm tall
-WALL_TOP_RADIUS = WALL_BASE_RADIUS + 2 * WALL_HALF_LENGTH * np.sin(WALL_FLARE)
-# Wide enough that neighbouring boxes overlap even at the top, where the ring is widest.
-WALL_HALF_WIDTH = 1.1 * (WALL_TOP_RADIUS + WALL_HALF_THICKNESS) * np.tan(np.pi / WALL_COUNT)
+WALL_OVERLAP = 1.1  # wall boxes this much wider than the ring's sides at the top, so that neighbours overlap
 FLOOR_MASS, WALL_MASS = 0.12, 0.012  # 0.29 kg in all, a light ceramic bowl
 
 
-def _wall(k):
+def _wall(k, base_radius, half_length, half_thickness):
     """Centre and orientation of wall box k (local x radial, y tangential, z up the wall)."""
     angle = 2 * np.pi * k / WALL_COUNT
     quat = quat_mul(quat_axis_angle(Z_AXIS, angle), quat_axis_angle((0.0, 1.0, 0.0), WALL_FLARE))
     radial = np.array([np.cos(angle), np.sin(angle), 0.0])
     up = rotate(quat, np.array([0.0, 0.0, 1.0]))
     # The box starts at the table and is lifted so that its lowest (outer) edge is on the table.
-    centre = WALL_BASE_RADIUS * radial + WALL_HALF_LENGTH * up
-    centre[2] += WALL_HALF_THICKNESS * np.sin(WALL_FLARE)
+    centre = base_radius * radial + half_length * up
+    centre[2] += half_thickness * np.sin(WALL_FLARE)
     return centre, quat
 
 
-WALL_TOP = _wall(0)[0][2] + WALL_HALF_LENGTH * np.cos(WALL_FLARE) + WALL_HALF_THICKNESS * np.sin(WALL_FLARE)
-# Inner top edge of the rim: its highest line, where a palm laid on the rim rests.
-RIM_INNER_RADIUS = WALL_TOP_RADIUS - WALL_HALF_THICKNESS * np.cos(WALL_FLARE)
-_WALLS = "\n".join(
-    f'  <geom name="bowl_wall{k}" type="box" pos="{_fmt(c)}" quat="{_fmt(q)}" '
-    f'size="{_fmt((WALL_HALF_THICKNESS, WALL_HALF_WIDTH, WALL_HALF_LENGTH))}" mass="{WALL_MASS}"/>'
-    for k, (c, q) in ((k, _wall(k)) for k in range(WALL_COUNT)))
-OBJECT_XML = f"""
+@dataclass(frozen=True)
+class Bowl:
+    """The bowl at a scale: its MJCF and the heights and radii the motion and the left hand need (m)."""
+    xml: str  # MJCF of the bowl body
+    floor_top: float  # height of the floor's top above the table
+    wall_top: float  # height of the rim's highest line
+    rim_inner_radius: float  # radius of the rim's inner top edge, where a palm laid on the rim rests
+    wall_inner_radius: float  # radius of the walls' inner face at the table (it flares out by WALL_FLARE)
+
+
+def make_bowl(scale=1.0):
+    """The bowl scaled uniformly by `scale` about its foot, its masses by scale**3."""
+    floor_radius, floor_half_height = scale * FLOOR_RADIUS, scale * FLOOR_HALF_HEIGHT
+    base_radius, half_thickness = scale * WALL_BASE_RADIUS, scale * WALL_HALF_THICKNESS
+    half_length = scale * WALL_HALF_LENGTH
+    top_radius = base_radius + 2 * half_length * np.sin(WALL_FLARE)
+    # Wide enough that neighbouring boxes overlap even at the top, where the ring is widest.
+    half_width = WALL_OVERLAP * (top_radius + half_thickness) * np.tan(np.pi / WALL_COUNT)
+    walls = "\n".join(
+        f'  <geom name="bowl_wall{k}" type="box" pos="{_fmt(c)}" quat="{_fmt(q)}" '
+        f'size="{_fmt((half_thickness, half_width, half_length))}" mass="{WALL_MASS * scale ** 3}"/>'
+        for k, (c, q) in ((k, _wall(k, base_radius, half_length, half_thickness)) for k in range(WALL_COUNT)))
+    xml = f"""
 <mujoco><worldbody><body name="bowl">
-  <geom name="bowl_floor" type="cylinder" pos="0 0 {FLOOR_HALF_HEIGHT}" size="{FLOOR_RADIUS} {FLOOR_HALF_HEIGHT}"
-        mass="{FLOOR_MASS}"/>
-{_WALLS}
+  <geom name="bowl_floor" type="cylinder" pos="0 0 {floor_half_height}" size="{floor_radius} {floor_half_height}"
+        mass="{FLOOR_MASS * scale ** 3}"/>
+{walls}
 </body></worldbody></mujoco>"""
+    wall_top = (_wall(0, base_radius, half_length, half_thickness)[0][2] + half_length * np.cos(WALL_FLARE)
+                + half_thickness * np.sin(WALL_FLARE))
+    return Bowl(xml, 2 * floor_half_height, wall_top, top_radius - half_thickness * np.cos(WALL_FLARE),
+                base_radius - half_thickness / np.cos(WALL_FLARE))
+
 
 BOWL_POS = np.array([0.0, -0.02, 0.0])  # resting on the table between the hands
 
 # The handle lies across the right palm, touching it under the knuckles, so that the closed
 # fingers squeeze its flat face against the palm.
 PALM_HALF_THICKNESS = 0.012
-TOOL_IN_PALM = (0.075, 0.0, -(PALM_HALF_THICKNESS + HANDLE_HALF[2]) - 0.0002) + IDENTITY
 # The left palm lies flat on the bowl's far (+y) rim, fingers pointing away from the bowl (world
 # +y), the rim under the middle of the palm (palm x RIM_IN_PALM_X) so that the closing fingers
 # hook down over the outside of the wall while the thumb closes on the inside; 0.5 mm of contact
@@ -104,9 +151,15 @@ TOOL_IN_PALM = (0.075, 0.0, -(PALM_HALF_THICKNESS + HANDLE_HALF[2]) - 0.0002) + 
 # lifting out tip-up, runs into it.
 RIM_IN_PALM_X = 0.045
 LEFT_PALM_QUAT = quat_axis_angle(Z_AXIS, np.pi / 2)  # palm x (fingers) -> world +y
-LEFT_PALM_POS = BOWL_POS + np.array([0.0, RIM_INNER_RADIUS - RIM_IN_PALM_X, WALL_TOP + PALM_HALF_THICKNESS - 0.0005])
-_conj = quat_conj(LEFT_PALM_QUAT)
-OBJECT_IN_PALM = tuple(rotate(_conj, BOWL_POS - LEFT_PALM_POS)) + tuple(_conj)
+
+
+def bowl_in_left_palm(bowl):
+    """The bowl's pose in the left palm frame (7,), the palm lying on the far rim as described above."""
+    palm_pos = BOWL_POS + np.array([0.0, bowl.rim_inner_radius - RIM_IN_PALM_X,
+                                    bowl.wall_top + PALM_HALF_THICKNESS - 0.0005])
+    conj = quat_conj(LEFT_PALM_QUAT)
+    return tuple(rotate(conj, BOWL_POS - palm_pos)) + tuple(conj)
+
 
 # The right thumb stays straight and lies along the handle (only its base closes). Curled, its
 # tip met the handle's edge first and sank in fastest under the pre-load, which left the other
@@ -120,7 +173,7 @@ HOVER = 0.012  # lowest point above the floor before coming down for a scoop (m)
 LIFT = 0.032  # lowest point above the floor when lifted out after a scoop (m)
 TIP_DOWN, TIP_UP = np.deg2rad(-10.0), np.deg2rad(15.0)  # scoop pitch at the start and end of a sweep
 # y of the floor contact along a sweep, from the bowl centre (m): the spoon's bowl keeps 3 mm
-# off the walls at both ends.
+# off the walls at both ends (the default spoon and bowl; `sweep_ends` moves them for a variant).
 SWEEP_START, SWEEP_END = -0.014, 0.013
 SWEEP_BOW = 0.008  # the sweep curves sideways (x) by this much in its middle (m)
 LIFT_BACK = 0.032  # the spoon drifts back (-y) while lifting out, away from the left palm (m)
@@ -131,60 +184,99 @@ LOWER_S, SWEEP_S, LIFT_S, RETURN_S = 0.35, 0.85, 0.6, 0.5
 FIRST_LOWER_AT = 0.25  # hold still a moment, then come down: contact at 0.55 s (before 0.8 s)
 
 
-def _key_frames():
+def _key_frames(sweep_start, sweep_end):
     """Rows (time, floor-contact x, y, lowest-point height above the floor, scoop pitch)."""
-    rows = [(0.0, SCOOP_X[0], SWEEP_START, HOVER, TIP_DOWN)]
+    rows = [(0.0, SCOOP_X[0], sweep_start, HOVER, TIP_DOWN)]
     t = FIRST_LOWER_AT
-    rows.append((t, SCOOP_X[0], SWEEP_START, HOVER, TIP_DOWN))
+    rows.append((t, SCOOP_X[0], sweep_start, HOVER, TIP_DOWN))
     for k, x in enumerate(SCOOP_X):
         if k > 0:  # move back over the next start, tip down again
             t += RETURN_S
-            rows.append((t, x, SWEEP_START, HOVER, TIP_DOWN))
+            rows.append((t, x, sweep_start, HOVER, TIP_DOWN))
         t += LOWER_S
-        rows.append((t, x, SWEEP_START, -PRESS_DEPTH, TIP_DOWN))
+        rows.append((t, x, sweep_start, -PRESS_DEPTH, TIP_DOWN))
         t += SWEEP_S
-        rows.append((t, x, SWEEP_END, -PRESS_DEPTH, TIP_UP))
+        rows.append((t, x, sweep_end, -PRESS_DEPTH, TIP_UP))
         t += LIFT_S
-        rows.append((t, x, SWEEP_END - LIFT_BACK, LIFT, TIP_UP))
+        rows.append((t, x, sweep_end - LIFT_BACK, LIFT, TIP_UP))
     rows.append((DURATION, *rows[-1][1:]))
     return np.array(rows)
 
 
-KEY_FRAMES = _key_frames()
-
-
-def _lowest_point(pitch):
-    """Offset (K, 3) from the spoon bowl's centre to its lowest point, for the bowl pitched by
-    `pitch` about world x: the support point of the ellipsoid in direction -z."""
+def _lowest_point(pitch, bowl_half):
+    """Offset (K, 3) from the spoon bowl's centre to its lowest point, for the bowl (semi-axes
+    bowl_half) pitched by `pitch` about world x: the support point of the ellipsoid in direction -z."""
     down = np.stack([np.zeros_like(pitch), -np.sin(pitch), -np.cos(pitch)], -1)  # -z in the bowl frame
-    a2 = SPOON_BOWL_HALF ** 2
+    a2 = bowl_half ** 2
     local = a2 * down / np.sqrt((a2 * down ** 2).sum(-1, keepdims=True))
     return rotate(quat_axis_angle(X_AXIS, pitch), local)
 
 
-def motion(t):
-    """Times (K,) in seconds -> tool and object world poses (K, 7)."""
-    keys = KEY_FRAMES
-    seg = np.clip(np.searchsorted(keys[:, 0], t, side="right") - 1, 0, len(keys) - 2)
-    u = smoothstep((t - keys[seg, 0]) / (keys[seg + 1, 0] - keys[seg, 0]))[:, None]
-    x, y, height, pitch = (keys[seg, 1:] + u * (keys[seg + 1, 1:] - keys[seg, 1:])).T
-    # The sweep bows sideways: an arc through the start and end points of each sweep.
-    sweeping = (keys[seg, 3] < 0) & (keys[seg + 1, 3] < 0)
-    x = x + np.where(sweeping, SWEEP_BOW * np.sin(np.pi * u[:, 0]), 0.0)
-    # Place the spoon's bowl so that its lowest point is at the planned floor contact.
-    contact = BOWL_POS + np.stack([x, y, FLOOR_TOP + height], -1)
-    bowl_centre = contact - _lowest_point(pitch)
-    quat = quat_axis_angle(X_AXIS, pitch - HOLD_PITCH)
-    tool = np.concatenate([bowl_centre - rotate(quat, np.broadcast_to(SPOON_BOWL_CENTRE, bowl_centre.shape)),
-                           quat], -1)
-    bowl = np.tile(np.concatenate([BOWL_POS, IDENTITY]), (len(t), 1))
-    return {"tool_pose": tool, "object_pose": bowl}
+def _touching_wall_y(side, pitch, spoon, bowl):
+    """The floor-contact y (from the bowl centre) at which the spoon's bowl, pressed into the floor at
+    `pitch`, touches the wall on side (+1: +y, -1: -y), the wall a plane flaring out by WALL_FLARE."""
+    normal = np.array([0.0, side * np.cos(WALL_FLARE), -np.sin(WALL_FLARE)])  # out through the wall
+    pitched = quat_to_mat(quat_axis_angle(X_AXIS, pitch))
+    reach = np.sqrt(normal @ pitched @ np.diag(spoon.bowl_half ** 2) @ pitched.T @ normal)  # ellipsoid support
+    low = _lowest_point(np.array([pitch]), spoon.bowl_half)[0]
+    centre_z = bowl.floor_top - PRESS_DEPTH - low[2]  # the spoon bowl's centre height, pressed into the floor
+    # Touching: normal . (0, y - low_y, centre_z) + reach = the wall plane's distance along the normal.
+    return low[1] + (bowl.wall_inner_radius * np.cos(WALL_FLARE) - reach - normal[2] * centre_z) / normal[1]
 
 
-TASK = Task(
-    name="scoop_bowl",
-    description="spoon in the right hand scoops inside a bowl steadied on the table by the left hand",
-    tool_xml=TOOL_XML, object_xml=OBJECT_XML, tool_name="spoon", object_name="bowl",
-    duration=DURATION, tool_in_palm=TOOL_IN_PALM, object_in_palm=OBJECT_IN_PALM, motion=motion,
-    close=RIGHT_THUMB_CLOSE,
-)
+def sweep_ends(spoon, bowl):
+    """Floor-contact y of a sweep's start and end (from the bowl centre, m): SWEEP_START and SWEEP_END
+    moved as far as the y where the spoon's bowl touches each wall moves from the default spoon and
+    bowl's, so that each end keeps its clearance. ValueError when no sweep is left."""
+    ends = []
+    for side, pitch, default_end in ((-1, TIP_DOWN, SWEEP_START), (1, TIP_UP, SWEEP_END)):
+        ends.append(default_end + (_touching_wall_y(side, pitch, spoon, bowl)
+                                   - _touching_wall_y(side, pitch, DEFAULT_SPOON, DEFAULT_BOWL)))
+    if ends[1] <= ends[0]:
+        raise ValueError(f"the spoon's bowl ({100 * 2 * spoon.bowl_half[1]:.1f} cm long) leaves no room to sweep "
+                         f"on the bowl's floor ({100 * 2 * bowl.wall_inner_radius:.1f} cm across at the foot)")
+    return tuple(ends)
+
+
+def scoop_motion(spoon, bowl, sweep):
+    """motion(t) for the spoon and the bowl, the sweeps from sweep[0] to sweep[1] (floor-contact y)."""
+    keys = _key_frames(*sweep)
+
+    def motion(t):
+        """Times (K,) in seconds -> tool and object world poses (K, 7)."""
+        seg = np.clip(np.searchsorted(keys[:, 0], t, side="right") - 1, 0, len(keys) - 2)
+        u = smoothstep((t - keys[seg, 0]) / (keys[seg + 1, 0] - keys[seg, 0]))[:, None]
+        x, y, height, pitch = (keys[seg, 1:] + u * (keys[seg + 1, 1:] - keys[seg, 1:])).T
+        # The sweep bows sideways: an arc through the start and end points of each sweep.
+        sweeping = (keys[seg, 3] < 0) & (keys[seg + 1, 3] < 0)
+        x = x + np.where(sweeping, SWEEP_BOW * np.sin(np.pi * u[:, 0]), 0.0)
+        # Place the spoon's bowl so that its lowest point is at the planned floor contact.
+        contact = BOWL_POS + np.stack([x, y, bowl.floor_top + height], -1)
+        bowl_centre = contact - _lowest_point(pitch, spoon.bowl_half)
+        quat = quat_axis_angle(X_AXIS, pitch - HOLD_PITCH)
+        tool = np.concatenate([bowl_centre - rotate(quat, np.broadcast_to(spoon.bowl_centre, bowl_centre.shape)),
+                               quat], -1)
+        bowl_pose = np.tile(np.concatenate([BOWL_POS, IDENTITY]), (len(t), 1))
+        return {"tool_pose": tool, "object_pose": bowl_pose}
+
+    return motion
+
+
+DEFAULT_SPOON, DEFAULT_BOWL = make_spoon(), make_bowl()
+
+
+def variant(tool_scale=1.0, object_scale=1.0):
+    """scoop_bowl with the spoon scaled by tool_scale and the bowl by object_scale (see the module
+    docstring); at 1, 1 the task itself."""
+    spoon, bowl = make_spoon(tool_scale), make_bowl(object_scale)
+    return Task(
+        name="scoop_bowl",
+        description="spoon in the right hand scoops inside a bowl steadied on the table by the left hand",
+        tool_xml=spoon.xml, object_xml=bowl.xml, tool_name="spoon", object_name="bowl", duration=DURATION,
+        tool_in_palm=(0.075, 0.0, -(PALM_HALF_THICKNESS + spoon.handle_half[2]) - 0.0002) + IDENTITY,
+        object_in_palm=bowl_in_left_palm(bowl), motion=scoop_motion(spoon, bowl, sweep_ends(spoon, bowl)),
+        close=RIGHT_THUMB_CLOSE,
+    )
+
+
+TASK = variant()
