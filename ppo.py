@@ -6,6 +6,7 @@
     python ppo.py --play runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
     python ppo.py --list-tasks                      # tasks, tools, objects, zero-shot pairs
     python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --task cut_apple   # zero-shot
+    python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --variant tool_scale=0.8   # a variant
     python ppo.py --task my_reference.npz           # train on a reference file (docs/tasks.md)
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
 
@@ -47,6 +48,7 @@ def flag(default, help, choices=None, low=None, high=None):
 @dataclass
 class Args:
     task: str = flag("spread_bread", "task name (see --list-tasks) or a reference .npz (docs/tasks.md)")
+    variant: str = flag("", "evaluation only: the task at other geometry or errors, e.g. tool_scale=0.8,error_seed=1")
     hand: str = flag("artimano", "hand model (see hands/)", envlib.HANDS)
     reference: str = flag("demonstration", "reference recipe: demonstration (capture-like errors) | clean", tasks.RECIPES)
     policy: str = flag("physgraph", "PhysGraph, PhysGraph without bias, or the ManipTrans-style MLP", POLICIES)
@@ -656,6 +658,20 @@ def validate(args):
         raise UsageError("--precision bf16 is PhysGraph's CPU autocast path; with --device cuda use fp32 or auto")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
+    if args.variant:
+        check_variant(args)
+
+
+def check_variant(args):
+    """--variant: for --eval or --play, of a named task, its parameters and values valid (one line each)."""
+    if not (args.eval or args.play):
+        raise UsageError("--variant is for evaluation (--eval or --play): a run trains on its task itself")
+    if args.task.endswith(".npz"):
+        raise UsageError(f"--variant needs a task name, not a reference file ({args.task})")
+    try:
+        tasks.get(args.task, args.variant)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 # ---- Precision and provenance: what a number depends on besides the flags -------------------------
@@ -715,11 +731,17 @@ def run_tool(module, *argv):
 
 
 def open_env(args, **kwargs):
-    """envlib.Env of args' task, hand, reference recipe and token layout (a bad reference file: UsageError)."""
+    """envlib.Env of args' task (or its --variant), hand, reference recipe and token layout (a bad reference
+    file, or a variant whose reference fails its penetration check: UsageError)."""
     try:
-        return envlib.Env(args.task, args.hand, reference=args.reference, tokens=args.tokens, **kwargs)
+        return envlib.Env(tasks.get(args.task, args.variant) if args.variant else args.task, args.hand,
+                          reference=args.reference, tokens=args.tokens, **kwargs)
     except ValueError as exc:
         if args.task.endswith(".npz"):
+            raise UsageError(str(exc)) from None
+        raise
+    except RuntimeError as exc:
+        if args.variant:
             raise UsageError(str(exc)) from None
         raise
 

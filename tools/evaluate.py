@@ -4,7 +4,7 @@ the learning curve of a run from its snapshot checkpoints.
     python -m tools.evaluate RUN_DIR [--device cpu]     # evaluation.json/.md and curve.csv (ppo.py runs it)
     python -m tools.evaluate --eval RUN/checkpoint.pt   # the table only (also `python ppo.py --eval ...`)
 
-Flags are ppo.py's (--eval-episodes, --task for a zero-shot variant, --device, --threads). Every
+Flags are ppo.py's (--eval-episodes, --task for a zero-shot variant, --variant, --device, --threads). Every
 evaluation steps envs of its own with a fixed seed: the policy's mean (or sampled) actions from
 perturbed frame 0 and from random start frames, one episode per env.
 """
@@ -44,12 +44,13 @@ class ReplayPolicy(nn.Module):
 
 def load_for_eval(path, args, explicit=()):
     """The policy of a checkpoint with the run's own Args; flags given explicitly (task, hand,
-    policy, ...) must match it. Returns (policy, its Args, a one-env Env)."""
+    policy, ...) must match it, and args.variant picks a variant of the task to evaluate on.
+    Returns (policy, its Args, a one-env Env)."""
     ckpt = ppo.load_checkpoint(path)
     overrides = {k: getattr(args, k) for k in ("task", "hand", "reference", "policy", "preset", "precision", "tokens")
                  if k in explicit}
     saved = ppo.Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
-                        "eval_episodes": args.eval_episodes, "threads": args.threads})
+                        "eval_episodes": args.eval_episodes, "threads": args.threads, "variant": args.variant})
     ppo.validate(saved)
     saved = dataclasses.replace(saved, precision=ppo.resolve_precision(saved.precision, args.device)[0])
     env = ppo.open_env(saved, num_envs=1)
@@ -60,6 +61,8 @@ def load_for_eval(path, args, explicit=()):
         if (tasks.get(saved.task).zero_shot_of if saved.task in tasks.names() else "") != trained_on:
             print(f"note: {saved.task} is not a zero-shot variant of {trained_on} (see --list-tasks); the node "
                   f"structure matches, the task may not")
+    if saved.variant:
+        print(f"variant: a policy trained on {trained_on}, evaluated on {env.task.name}")
     policy = ppo.make_policy(saved.policy, env, **ppo.policy_options(saved))
     policy.load_state_dict(ckpt["policy"])
     return policy.to(torch.device(args.device)).eval(), saved, env

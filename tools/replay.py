@@ -1,6 +1,7 @@
 """The zero-action replay report for task authors, and the same facts for a trained policy.
 
     python -m tools.replay TASK [--hand HAND] [--save F]    # a reference replayed with zero actions
+    python -m tools.replay cut_bread --variant tool_scale=0.8,object_scale=1.25   # ... of a variant (docs/tasks.md)
     python -m tools.replay --checkpoint RUN/checkpoint.pt    # a policy beside the replay, same starts
     python -m tools.replay cut_apple --checkpoint RUN/checkpoint.pt   # ... on another task (zero-shot)
 
@@ -69,25 +70,27 @@ def zero_actions(env):
 
 
 def replay_report(task, hand="artimano", reference="demonstration", episodes=32):
-    """Build the reference and replay it with zero actions, one episode per env, from perturbed
-    frame 0 (start_perturbation) and from random start frames; returns a dict of facts."""
+    """Build the reference of task (a name, a tasks.Task such as a variant, or a reference .npz) and replay
+    it with zero actions, one episode per env, from perturbed frame 0 (start_perturbation) and from random
+    start frames; returns a dict of facts."""
     env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=reference, start_perturbation=True)
     ref = env.ref
     in_contact = ref["part_dist"] <= 0
     facts = {"replay_" + k: v for k, v in rollout_facts(env, zero_actions(env)).items()}
     return {
-        "reference": env.reference, "frames": env.num_frames, **tasks.penetration_report(ref), "preload": ref["preload"],
+        "task": env.task.name, "reference": env.reference, "frames": env.num_frames, **tasks.penetration_report(ref),
+        "preload": ref["preload"],
         "reference_contact_s": float(in_contact.sum() / tasks.FPS),
         "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
         "replay_success_random_start": replay_success(task, hand, reference, episodes), **facts,
     }
 
 
-def checkpoint_report(path, episodes=64, seed=1234, task=""):
+def checkpoint_report(path, episodes=64, seed=1234, task="", variant=""):
     """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
     frame-0 starts (the env seed of tools.evaluate), on its own task or on `task` (zero-shot, as
-    `ppo.py --eval CKPT --task T`); returns {"policy": facts, "replay": facts}."""
-    cli = ppo.Args(eval=path, threads=1, task=task or ppo.Args.task)
+    `ppo.py --eval CKPT --task T`), or on a variant of it; returns {"policy": facts, "replay": facts}."""
+    cli = ppo.Args(eval=path, threads=1, task=task or ppo.Args.task, variant=variant)
     policy, args, _ = evaluate.load_for_eval(path, cli, explicit=("task",) if task else ())
     out = {}
     for who in ("policy", "replay"):
@@ -113,6 +116,8 @@ def main(argv=None):
     """The command line of `python -m tools.replay TASK`."""
     parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
     parser.add_argument("task", nargs="?", default="", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
+    parser.add_argument("--variant", default="", help="the task at other geometry or with another capture's errors, "
+                        "e.g. tool_scale=0.8,object_scale=1.25,error_seed=1 (docs/tasks.md)")
     parser.add_argument("--hand", default="artimano", help=f"hand model ({', '.join(HANDS)})")
     parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
@@ -121,19 +126,26 @@ def main(argv=None):
     cli = parser.parse_args(argv)
     if not cli.task and not cli.checkpoint:
         parser.error("give a TASK or --checkpoint RUN/checkpoint.pt")
+    if cli.variant and cli.task.endswith(".npz"):
+        parser.exit(2, f"error: --variant needs a task name, not a reference file ({cli.task})\n")
     try:
         if cli.checkpoint:
-            report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task)
+            report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=cli.variant)
             for key in report["policy"]:
                 print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'][key]}")
             return
-        for key, value in replay_report(cli.task, cli.hand, cli.reference, cli.episodes).items():
+        task = tasks.get(cli.task, cli.variant) if cli.variant else cli.task
+        for key, value in replay_report(task, cli.hand, cli.reference, cli.episodes).items():
             print(f"{key:32s} {value}")
         if cli.save:
-            task = tasks.get(cli.task)
+            task = tasks.get(task) if isinstance(task, str) else task
             tasks.save_reference_file(cli.save, task, cli.hand, tasks.load_reference(task, cli.hand, cli.reference))
             print(f"reference written to {cli.save}")
     except (ValueError, ppo.UsageError) as e:
+        parser.exit(2, f"error: {e}\n")
+    except RuntimeError as e:  # a variant's reference that fails its penetration check
+        if not cli.variant:
+            raise
         parser.exit(2, f"error: {e}\n")
 
 

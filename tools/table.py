@@ -4,9 +4,9 @@ Every (task, hand, policy, seed) is one ppo.py training run (its own training an
 its own folder OUT/<task>_<hand>_<policy>_s<seed>, where it writes progress.csv, curve.csv,
 checkpoint.pt and evaluation.json. This module plans the runs (finished ones are skipped,
 interrupted ones continued), launches at most --jobs at once, evaluates the zero-shot variants
-(--zero-shot), and aggregates the finished runs over seeds into OUT/table.md, OUT/table.csv and
-the learning curves OUT/curves_*.svg (per-task bootstrap intervals, IQM and probability of
-improvement from tools/stats.py).
+(--zero-shot; with --variant V also each task's variant V, e.g. tool_scale=0.8), and aggregates
+the finished runs over seeds into OUT/table.md, OUT/table.csv and the learning curves
+OUT/curves_*.svg (per-task bootstrap intervals, IQM and probability of improvement from tools/stats.py).
 """
 import csv
 import dataclasses
@@ -118,6 +118,7 @@ class TableConfig:
     dry_run: bool = False
     no_train: bool = False   # train nothing: the table of the runs already finished (a partial table)
     zero_shot: bool = False  # after training: every finished run evaluated on its task's zero-shot variants
+    variants: tuple = ()     # with zero_shot, also on these variants of its task (tasks.get(task, variant))
 
     def runs(self):
         """Every run, seed by seed, so that one seed of every task and policy finishes first."""
@@ -162,6 +163,9 @@ def table_parser():
                         "have finished (those still to train or continue are left out and counted)")
     parser.add_argument("--zero-shot", action="store_true", help="then evaluate every finished run's checkpoint on its "
                         "task's zero-shot variants (--list-tasks), evaluation only, into zeroshot_<task>.json")
+    parser.add_argument("--variant", action="append", default=[], help="with --zero-shot: also evaluate on this "
+                        "variant of every task (e.g. tool_scale=0.8,object_scale=1.25; docs/tasks.md), into "
+                        "zeroshot_<task>@<variant>.json; repeat the flag for a sweep")
     return parser
 
 
@@ -205,7 +209,8 @@ def parse_table_args(argv):
         seeds=parse_seeds(a.seeds if a.seeds is not None else preset["seeds"]), steps=steps, jobs=a.jobs,
         out=os.path.abspath(a.out or preset["out"]), reference=a.reference, envs=a.envs,
         eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, no_train=a.no_train, zero_shot=a.zero_shot,
-        command=shlex.join(["python", "bench.py", "table"] + list(argv)))
+        variants=tuple(a.variant), command=shlex.join(["python", "bench.py", "table"] + list(argv)))
+    check_variants(cfg)
     ppo.check_choice("reference", cfg.reference, tasks.RECIPES)
     ppo.check_choice("token layout", cfg.tokens, envlib.TOKEN_LAYOUTS)
     _, given = ppo.parse_args(ppo_flags)
@@ -214,6 +219,32 @@ def parse_table_args(argv):
         raise ppo.UsageError(f"--{taken[0].replace('_', '-')} cannot follow `--`: bench.py table sets it for every run")
     ppo.validate(cfg.run_args(cfg.runs()[0]))   # e.g. a --minibatch larger than --envs x --horizon
     return cfg
+
+
+def check_variants(cfg):
+    """--variant: only with --zero-shot, and every one a variant of every task of the table, not the task
+    itself (a UsageError naming the task and the parameter otherwise)."""
+    if cfg.variants and not cfg.zero_shot:
+        raise ppo.UsageError("--variant is evaluation only: give it with --zero-shot")
+    for variant in cfg.variants:
+        for task in cfg.tasks:
+            try:
+                made = tasks.get(task, variant)
+            except ValueError as exc:
+                raise ppo.UsageError(str(exc)) from None
+            if made is tasks.get(task):
+                raise ppo.UsageError(f"--variant {variant} is {task} itself: every parameter at its default")
+
+
+def build_variant_references(cfg):
+    """The reference of every variant of the table for every hand, made before anything trains, so that one
+    whose reference fails its penetration check stops the table at once (a UsageError, one line)."""
+    for task, variant in ((t, v) for v in cfg.variants for t in cfg.tasks):
+        for hand in cfg.hands:
+            try:
+                tasks.load_reference(tasks.get(task, variant), hand, cfg.reference)
+            except RuntimeError as exc:
+                raise ppo.UsageError(str(exc)) from None
 
 
 # Reading a run folder ------------------------------------------------------------------------
@@ -380,6 +411,7 @@ def run_table(cfg):
         print(f"table: {counts['finished']} of {len(plan)} runs finished (--no-train: nothing trained); "
               f"wrote {', '.join(write_table(cfg))}", flush=True)
         return 0
+    build_variant_references(cfg)
     os.makedirs(cfg.out, exist_ok=True)
     finished = [(run.policy, read_progress(cfg.run_dir(run))["seconds"][-1]) for run, st in plan if st == "finished"]
     done, failed, running, t0 = counts["finished"], [], {}, time.time()
@@ -426,9 +458,12 @@ def run_table(cfg):
     return 1 if failed else 0
 
 
-def zero_shot_targets(task):
-    """The zero-shot variants of a task (tasks whose zero_shot_of names it), e.g. cut_bread -> cut_apple."""
-    return [t for t in tasks.names() if tasks.get(t).zero_shot_of == task]
+def zero_shot_targets(task, variants=()):
+    """What --zero-shot evaluates a run of `task` on, as (label, task, variant): its zero-shot variants
+    (tasks whose zero_shot_of names it, e.g. cut_bread -> cut_apple), then its variants of --variant
+    (labelled by the variant's name, e.g. cut_bread@tool_scale=0.8)."""
+    return ([(t, t, "") for t in tasks.names() if tasks.get(t).zero_shot_of == task]
+            + [(tasks.get(task, v).name, task, v) for v in variants])
 
 
 def evaluate_zero_shot(cfg):
@@ -436,13 +471,15 @@ def evaluate_zero_shot(cfg):
     policy beside the target's zero-action replay floors) on each variant into
     RUN_DIR/zeroshot_<target>.json; runs that have one are skipped."""
     for run, result in collect_results(cfg).items():
-        for target in zero_shot_targets(run.task):
+        for target, task, variant in zero_shot_targets(run.task, cfg.variants):
             path = os.path.join(cfg.run_dir(run), f"zeroshot_{target}.json")
             if os.path.isfile(path) and json.load(open(path)).get("eval_episodes") == cfg.eval_episodes:
                 continue
             t0 = time.time()
-            want = dataclasses.replace(ppo.Args(), task=target, eval_episodes=cfg.eval_episodes)
-            policy, saved, _ = evaluate.load_for_eval(os.path.join(cfg.run_dir(run), "checkpoint.pt"), want, {"task"})
+            checkpoint = os.path.join(cfg.run_dir(run), "checkpoint.pt")
+            want = dataclasses.replace(ppo.Args(), task=task, variant=variant, eval=checkpoint,
+                                       eval_episodes=cfg.eval_episodes)
+            policy, saved, _ = evaluate.load_for_eval(checkpoint, want, {"task"})
             rows = evaluate.evaluation_rows(policy, saved)
             ppo.write_atomic(path, json.dumps({"source": run.task, "task": target, "hand": run.hand, "policy": run.policy,
                                                "seed": run.seed, "eval_episodes": cfg.eval_episodes, "rows": rows,
@@ -459,7 +496,7 @@ def zero_shot_markdown(cfg, results):
     from one that tracks worse than the replay when every SR from frame 0 is 0)."""
     lines = []
     for source in cfg.tasks:
-        for target in zero_shot_targets(source):
+        for target, _, _ in zero_shot_targets(source, cfg.variants):
             found = {}
             for run in sorted(results, key=lambda r: r.seed):
                 path = os.path.join(cfg.run_dir(run), f"zeroshot_{target}.json")
