@@ -11,7 +11,8 @@ several sections share are in conftest.py.
    no-bias ablation; gradients of every parameter; bf16; the running normaliser; parameter counts.
 2. env.py, tasks/ and hands/: the graph derived from the MJCF, every task's reference against the
    5 mm penetration check and its zero-action replay for a second, the reference cache and the
-   demonstration recipe, perturbed starts, contacts against MuJoCo's own contact list and forces
+   demonstration recipe, perturbed starts, task variants (scaled parts, recomputed motion, the task's
+   demonstration errors, bad input), contacts against MuJoCo's own contact list and forces
    against mj_contactForce (an articulated tool too), reward, failure causes and metrics on known
    states, determinism, resets, bad actions, divergence, the rotation helpers against MuJoCo, the
    hand generators, Shadow, Allegro and Inspire (graphs, couplings, every task's scene, retargeted
@@ -799,6 +800,179 @@ def test_perturbed_starts_move_each_part_with_its_palm():
         data.qpos[:] = e._qpos[i]
         tasks._scene.kinematics_and_contacts(m, data)
         assert tasks.deepest_penetration(m, data, hand_bodies, parts) <= tasks.MAX_PENETRATION
+
+
+# ---- task variants: other geometry, the same demonstration errors (tasks/_task.py) ----
+
+def test_the_default_variant_is_the_task_itself():
+    """With every parameter at its default (given or not), a variant is the task's own Task, so its
+    references are the task's; a task file's variant() at its defaults makes the same scene and motion."""
+    for name in ("cut_bread", "scoop_bowl"):
+        task = tasks.get(name)
+        for default in ("", "tool_scale=1,object_scale=1.0,error_seed=0", {"tool_scale": 1.0}, None):
+            assert tasks.get(name, default) is task
+        assert tasks.get(f"{name}@tool_scale=1") is task
+        made = sys.modules[f"tasks.{name}"].variant()
+        times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
+        assert (made.tool_xml, made.object_xml, made.tool_in_palm, made.object_in_palm) == \
+            (task.tool_xml, task.object_xml, task.tool_in_palm, task.object_in_palm)
+        for key, value in task.motion(times).items():
+            assert np.array_equal(made.motion(times)[key], value), key
+    task = tasks.get("cut_bread")
+    for recipe in tasks.RECIPES:
+        ours, default = tasks.load_reference(task, "artimano", recipe), tasks.load_reference(tasks.get("cut_bread", ""),
+                                                                                            "artimano", recipe)
+        assert all(np.array_equal(np.asarray(ours[k]), np.asarray(default[k])) for k in ours)
+
+
+def _geoms(model, body):
+    """{geom name: (size (3,), mass of its body)} of a body's geoms in a compiled model."""
+    ids = [g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body(body).id]
+    return {model.geom(g).name: model.geom_size[g].copy() for g in ids}, float(model.body_mass[model.body(body).id])
+
+
+def test_a_scaled_cut_bread_has_scaled_parts_and_its_edge_meets_the_new_crust():
+    """cut_bread@tool_scale=0.8,object_scale=1.25, read from the compiled scene: every knife and loaf geom
+    scaled by its factor, masses by its cube; during the strokes the knife origin sits at the new loaf
+    top - press depth + the new edge depth, above the new cut, and the left hand keeps its reach."""
+    from tasks import cut_bread
+    base, variant = tasks.get("cut_bread"), tasks.get("cut_bread", "object_scale=1.25,tool_scale=0.8")
+    assert variant.name == "cut_bread@tool_scale=0.8,object_scale=1.25" and tasks.get(variant.name).name == variant.name
+    models = [tasks.scene_spec(t, "artimano").compile() for t in (base, variant)]
+    for body, scale in (("knife", 0.8), ("bread", 1.25)):
+        (sizes, mass), (scaled, scaled_mass) = (_geoms(m, body) for m in models)
+        for geom, size in sizes.items():
+            np.testing.assert_allclose(scaled[geom], scale * size, rtol=1e-12)
+        assert scaled_mass == pytest.approx(scale ** 3 * mass, rel=1e-12)
+    m = models[1]
+    loaf_top = 2 * m.geom_size[m.geom("bread_loaf").id][2]
+    blade = m.geom("knife_blade").id
+    edge_depth = m.geom_size[blade][2] - m.geom_pos[blade][2]  # the blade's lowest face below the knife origin
+    stroke = np.arange(int(cut_bread.STROKE_START * tasks.FPS), int(cut_bread.LIFT_START * tasks.FPS)) / tasks.FPS
+    tool = variant.motion(stroke)["tool_pose"]
+    np.testing.assert_allclose(tool[:, 2], loaf_top - cut_bread.PRESS_DEPTH + edge_depth, atol=1e-12)
+    loaf_half_x = m.geom_size[m.geom("bread_loaf").id][0]
+    np.testing.assert_allclose(tool[:, 0], cut_bread.LOAF_XY[0] + loaf_half_x - 1.25 * cut_bread.SLICE, atol=1e-12)
+    np.testing.assert_allclose(variant.tool_in_palm[2], -(0.012 + 0.8 * cut_bread.KNIFE_HANDLE_HALF[2]) - 0.0002)
+    reach = [t.object_in_palm[0] + t.motion(stroke[:1])["tool_pose"][0, 0] for t in (base, variant)]  # wrist to blade
+    assert reach[0] == pytest.approx(reach[1], abs=1e-12)
+    assert variant.object_in_palm[2] == pytest.approx(-(0.012 - 0.0005) - loaf_top / 2, abs=1e-12)
+
+
+def _spoon_clearances(task):
+    """Per reference frame: the spoon bowl's distance to the nearest bowl wall and to the floor (m)."""
+    m = tasks.scene_spec(task, "artimano").compile()
+    data = mujoco.MjData(m)
+    times = np.arange(int(round(task.duration * tasks.FPS)) + 1) / tasks.FPS
+    motion = task.motion(times)
+    spoon, floor = m.geom("spoon_bowl").id, m.geom("bowl_floor").id
+    walls = [g for g in range(m.ngeom) if m.geom(g).name.startswith("bowl_wall")]
+    out = []
+    for pose, bowl in zip(motion["tool_pose"], motion["object_pose"]):
+        data.qpos[tasks.part_qpos_adr(m, "spoon"):][:7], data.qpos[tasks.part_qpos_adr(m, "bowl"):][:7] = pose, bowl
+        mujoco.mj_kinematics(m, data)
+        out.append((min(mujoco.mj_geomDistance(m, data, spoon, w, 0.1, None) for w in walls),
+                    mujoco.mj_geomDistance(m, data, spoon, floor, 0.1, None)))
+    return np.array(out).T
+
+
+@pytest.mark.parametrize("variant", ["tool_scale=1.25", "object_scale=0.8"])
+def test_a_scaled_scoop_bowl_keeps_its_press_depth_and_wall_clearance(variant):
+    """scoop_bowl with a larger spoon or a smaller bowl: the spoon and bowl geoms scaled and their masses by
+    the cube; the spoon's bowl still presses PRESS_DEPTH into the (moved) floor and keeps about the default's
+    clearance to the walls (MuJoCo's distances); the sweeps are shorter, there being less room."""
+    from tasks import scoop_bowl
+    base, task = tasks.get("scoop_bowl"), tasks.get("scoop_bowl", variant)
+    scale = float(variant.split("=")[1])
+    body = "spoon" if variant.startswith("tool") else "bowl"
+    models = [tasks.scene_spec(t, "artimano").compile() for t in (base, task)]
+    (sizes, mass), (scaled, scaled_mass) = (_geoms(m, body) for m in models)
+    for geom, size in sizes.items():
+        np.testing.assert_allclose(scaled[geom], scale * size, rtol=1e-5)  # the MJCF's 6 significant digits
+    assert scaled_mass == pytest.approx(scale ** 3 * mass, rel=1e-12)
+    (wall, floor), (base_wall, base_floor) = _spoon_clearances(task), _spoon_clearances(base)
+    assert floor.min() == pytest.approx(-scoop_bowl.PRESS_DEPTH, abs=1e-5) == base_floor.min()
+    assert abs(wall.min() - base_wall.min()) < 0.0005 and wall.min() > 0.003
+    sweeps = [scoop_bowl.sweep_ends(scoop_bowl.make_spoon(s), scoop_bowl.make_bowl(o)) for s, o in
+              ((1.0, 1.0), (scale, 1.0) if body == "spoon" else (1.0, scale))]
+    assert sweeps[0] == (scoop_bowl.SWEEP_START, scoop_bowl.SWEEP_END) and 0 < np.diff(sweeps[1]) < np.diff(sweeps[0])
+
+
+def test_a_variant_keeps_its_tasks_demonstration_errors_and_error_seed_changes_them():
+    """A geometry variant's demonstration errors are its task's, array for array (seeded by the task's
+    name); error_seed gives another capture's errors at the same geometry; every variant has its own
+    name and a file-safe cache file, and an error_seed variant shares its geometry's clean reference."""
+    base = tasks.get("cut_bread")
+    scaled, seeded = tasks.get("cut_bread", "tool_scale=0.8"), tasks.get("cut_bread", "tool_scale=0.8,error_seed=2")
+    model = tasks.scene_spec(base, "artimano").compile()
+    errors = [tasks.demonstration_errors(model, t, "artimano", 120) for t in (base, scaled, seeded)]
+    for side in hands.SIDES:
+        for ours, theirs, other in zip(*(e[side] for e in errors)):
+            assert np.array_equal(ours, theirs) and not np.allclose(ours, other)
+    assert (scaled.capture, seeded.capture) == ("cut_bread", "cut_bread/error_seed=2")
+    paths = {t.name: [os.path.basename(tasks._reference._cache_path(t, "artimano", r)) for r in tasks.RECIPES]
+             for t in (base, scaled, seeded, tasks.get("cut_bread", "error_seed=1"))}
+    assert len({p[0] for p in paths.values()}) == 4 and len({p[1] for p in paths.values()}) == 2  # clean: 2 geometries
+    assert paths["cut_bread@tool_scale=0.8,error_seed=2"][1] == paths["cut_bread@tool_scale=0.8"][1]
+    assert paths["cut_bread@tool_scale=0.8"][0].startswith("cut_bread@tool_scale=0.8_artimano_demonstration_")
+    assert all(re.fullmatch(r"[\w.,=@+-]+\.npz", p) for names in paths.values() for p in names)
+
+
+@pytest.mark.parametrize("name, variant, message", [
+    ("cut_bread", "blade_scale=2", "unknown variant parameter 'blade_scale' of cut_bread; valid parameters: "
+                                   "tool_scale, object_scale, error_seed"),
+    ("cut_bread", "tool_scale=big", "cut_bread variant: tool_scale must be a positive number (a scale); got 'big'"),
+    ("cut_bread", "object_scale=0", "object_scale must be a positive number (a scale); got '0'"),
+    ("cut_bread", "tool_scale=-1", "tool_scale must be a positive number"),
+    ("cut_bread", "tool_scale=inf", "tool_scale must be a positive number"),
+    ("cut_bread", "error_seed=1.5", "cut_bread variant: error_seed must be a whole number >= 0; got '1.5'"),
+    ("cut_bread", "tool_scale", "cut_bread variant: 'tool_scale' is not parameter=value"),
+    ("cut_bread", "tool_scale=1,tool_scale=2", "cut_bread variant: tool_scale is given twice"),
+    ("cut_apple", "tool_scale=0.8", "unknown variant parameter 'tool_scale' of cut_apple (cut_apple has no geometry "
+                                    "variants); valid parameters: error_seed"),
+    ("scoop_bowl", "tool_scale=1.5", "scoop_bowl@tool_scale=1.5: the spoon's bowl (9.0 cm long) leaves no room"),
+])
+def test_bad_variants_are_one_line_errors_naming_them(name, variant, message):
+    with pytest.raises(ValueError) as error:
+        tasks.get(name, variant)
+    assert message in str(error.value) and "\n" not in str(error.value)
+
+
+def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
+    """ppo.py --eval, tools.replay and bench.py table --zero-shot: a bad variant (or --variant without
+    evaluation) is one line and exit code 2, as is a variant whose reference fails its penetration check."""
+    (tmp_path / "ref.npz").write_bytes(b"")
+    for argv, message in (
+            (["--eval", "x.pt", "--task", "cut_bread", "--variant", "handle=2"], "unknown variant parameter 'handle'"),
+            (["--task", "cut_bread", "--variant", "tool_scale=0.8"], "--variant is for evaluation (--eval or --play)"),
+            (["--eval", "x.pt", "--task", str(tmp_path / "ref.npz"), "--variant", "tool_scale=0.8"],
+             "--variant needs a task name, not a reference file")):
+        assert ppo.main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main(["scoop_bowl", "--variant", "object_scale=-2"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "object_scale must be a positive number" in err
+    assert len(err.strip().splitlines()) == 1
+    table = ["table", "--tasks", "cut_bread,scoop_bowl", "--out", str(tmp_path), "--dry-run"]
+    for extra, message in ((["--variant", "tool_scale=0.8"], "--variant is evaluation only: give it with --zero-shot"),
+                           (["--zero-shot", "--variant", "spoon=1"], "unknown variant parameter 'spoon' of cut_bread"),
+                           (["--zero-shot", "--variant", "error_seed=0"], "error_seed=0 is cut_bread itself")):
+        assert bench.main(table + extra) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    overlap = "reference of cut_bread@tool_scale=3.0/artimano: rh_index3 and knife_handle overlap by 9.0 mm at frame 0"
+
+    def failing_check(task, hand, recipe="demonstration"):
+        raise RuntimeError(overlap)
+    monkeypatch.setattr(tasks, "load_reference", failing_check)
+    with pytest.raises(SystemExit) as exit_:
+        replay_tool.main(["cut_bread", "--variant", "tool_scale=3"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.strip() == f"error: {overlap}"
+    with pytest.raises(ppo.UsageError, match=re.escape(overlap)):
+        ppo.open_env(ppo.Args(task="cut_bread", variant="tool_scale=3", eval="x.pt"), num_envs=1)
 
 
 # ---- contacts and forces against MuJoCo ----
@@ -2620,6 +2794,16 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
                   (("random", "success"), ("frame0", "E_t")) for who in ("policy", "replay")]
         line = next(x for x in md.splitlines() if x.startswith(f"| cut_bread -> cut_apple | artimano | {policy} |"))
         assert line.endswith(f"| {beside[0] * 100:.0f} / {beside[1] * 100:.0f} | {beside[2]:.2f} / {beside[3]:.2f} |")
+    # --zero-shot --variant: the same checkpoints on a variant of their own task too, cut_apple's kept
+    assert bench.main(argv[:cut] + ["--zero-shot", "--variant", "tool_scale=0.8"] + argv[cut:]) == 0
+    assert "zero-shot cut_bread_artimano_mlp_s0 -> cut_bread@tool_scale=0.8: SR" in capsys.readouterr().out
+    md = (tmp_path / "table" / "table.md").read_text()
+    for policy in ("nobias", "mlp"):
+        run_dir = tmp_path / "table" / f"cut_bread_artimano_{policy}_s0"
+        zero = json.loads((run_dir / "zeroshot_cut_bread@tool_scale=0.8.json").read_text())
+        assert (zero["source"], zero["task"]) == ("cut_bread", "cut_bread@tool_scale=0.8")
+        assert f"| cut_bread -> cut_bread@tool_scale=0.8 | artimano | {policy} | 1 |" in md
+        assert f"| cut_bread -> cut_apple | artimano | {policy} | 1 |" in md
 
 
 # ---- tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement) ----
