@@ -639,8 +639,9 @@ def check_choice(kind, value, valid):
         raise UsageError(f"unknown {kind} '{value}'; valid {plural}: {', '.join(valid)}")
 
 
-def validate(args):
-    """What argparse cannot check alone, one line each (exit code 2), before anything is written."""
+def validate(args, explicit=None):
+    """What argparse cannot check alone, one line each (exit code 2), before anything is written.
+    explicit: the flags given (None: all of them, e.g. a checkpoint's Args)."""
     if args.task.endswith(".npz") and not os.path.isfile(args.task):
         raise UsageError(f"reference file not found: {args.task}")
     if not args.task.endswith(".npz") and args.task not in tasks.names():
@@ -659,17 +660,19 @@ def validate(args):
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
     if args.variant:
-        check_variant(args)
+        check_variant(args, task_known=explicit is None or "task" in explicit)
 
 
-def check_variant(args):
-    """--variant: for --eval or --play, of a named task, its parameters and values valid (one line each)."""
+def check_variant(args, task_known=True):
+    """--variant: for --eval or --play, of a named task, its parameters and values valid for that task (one
+    line each). Without task_known (--eval CKPT without --task) the checkpoint's task is checked on loading."""
     if not (args.eval or args.play):
         raise UsageError("--variant is for evaluation (--eval or --play): a run trains on its task itself")
     if args.task.endswith(".npz"):
         raise UsageError(f"--variant needs a task name, not a reference file ({args.task})")
     try:
-        tasks.get(args.task, args.variant)
+        if task_known:
+            tasks.get(args.task, args.variant)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
@@ -767,7 +770,7 @@ def main(argv=None):
         if args.list_tasks:
             print(tasks.table())
             return 0
-        validate(args)
+        validate(args, explicit)
         torch.set_num_threads(args.threads)
         if args.eval or args.play:   # in tools/ (ppo.py imports nothing from tools/), with the same flags
             return run_tool("tools.evaluate" if args.eval else "tools.play", *argv)

@@ -950,6 +950,10 @@ def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
         assert ppo.main(argv) == 2
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
+    args, explicit = ppo.parse_args(["--eval", "x.pt", "--variant", "tool_scale=0.8"])   # the checkpoint's task decides
+    ppo.validate(args, explicit)
+    with pytest.raises(ppo.UsageError, match="unknown variant parameter 'tool_scale' of spread_bread"):
+        ppo.validate(args)                                                                # ... as when it is loaded
     with pytest.raises(SystemExit) as exit_:
         replay_tool.main(["scoop_bowl", "--variant", "object_scale=-2"])
     err = capsys.readouterr().err

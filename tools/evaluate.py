@@ -181,7 +181,7 @@ def checkpoint_flags(argv, flag, usage):
     args, explicit = ppo.parse_args(argv)
     if not getattr(args, flag):
         raise ppo.UsageError(usage)
-    ppo.validate(args)
+    ppo.validate(args, explicit)
     torch.set_num_threads(args.threads)
     return args, explicit
 
