@@ -6,6 +6,7 @@
     python ppo.py --play runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
     python ppo.py --list-tasks                      # tasks, tools, objects, zero-shot pairs
     python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --task cut_apple   # zero-shot
+    python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --variant tool_scale=0.8   # a variant
     python ppo.py --task my_reference.npz           # train on a reference file (docs/tasks.md)
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
 
@@ -47,6 +48,7 @@ def flag(default, help, choices=None, low=None, high=None):
 @dataclass
 class Args:
     task: str = flag("spread_bread", "task name (see --list-tasks) or a reference .npz (docs/tasks.md)")
+    variant: str = flag("", "evaluation only: the task at other geometry or errors, e.g. tool_scale=0.8,error_seed=1")
     hand: str = flag("artimano", "hand model (see hands/)", envlib.HANDS)
     reference: str = flag("demonstration", "reference recipe: demonstration (capture-like errors) | clean", tasks.RECIPES)
     policy: str = flag("physgraph", "PhysGraph, PhysGraph without bias, or the ManipTrans-style MLP", POLICIES)
@@ -637,8 +639,9 @@ def check_choice(kind, value, valid):
         raise UsageError(f"unknown {kind} '{value}'; valid {plural}: {', '.join(valid)}")
 
 
-def validate(args):
-    """What argparse cannot check alone, one line each (exit code 2), before anything is written."""
+def validate(args, explicit=None):
+    """What argparse cannot check alone, one line each (exit code 2), before anything is written.
+    explicit: the flags given (None: all of them, e.g. a checkpoint's Args)."""
     if args.task.endswith(".npz") and not os.path.isfile(args.task):
         raise UsageError(f"reference file not found: {args.task}")
     if not args.task.endswith(".npz") and args.task not in tasks.names():
@@ -656,6 +659,22 @@ def validate(args):
         raise UsageError("--precision bf16 is PhysGraph's CPU autocast path; with --device cuda use fp32 or auto")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
+    if args.variant:
+        check_variant(args, task_known=explicit is None or "task" in explicit)
+
+
+def check_variant(args, task_known=True):
+    """--variant: for --eval or --play, of a named task, its parameters and values valid for that task (one
+    line each). Without task_known (--eval CKPT without --task) the checkpoint's task is checked on loading."""
+    if not (args.eval or args.play):
+        raise UsageError("--variant is for evaluation (--eval or --play): a run trains on its task itself")
+    if args.task.endswith(".npz"):
+        raise UsageError(f"--variant needs a task name, not a reference file ({args.task})")
+    try:
+        if task_known:
+            tasks.get(args.task, args.variant)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 # ---- Precision and provenance: what a number depends on besides the flags -------------------------
@@ -715,10 +734,11 @@ def run_tool(module, *argv):
 
 
 def open_env(args, **kwargs):
-    """envlib.Env of args' task, hand, reference recipe and token layout (a bad reference file, or a
-    reference that cannot be built for this hand: UsageError)."""
+    """envlib.Env of args' task (or its --variant), hand, reference recipe and token layout (a bad reference
+    file, or a reference that cannot be built, tasks.ReferenceBuildError: UsageError)."""
     try:
-        return envlib.Env(args.task, args.hand, reference=args.reference, tokens=args.tokens, **kwargs)
+        return envlib.Env(tasks.get(args.task, args.variant) if args.variant else args.task, args.hand,
+                          reference=args.reference, tokens=args.tokens, **kwargs)
     except tasks.ReferenceBuildError as exc:
         raise UsageError(str(exc)) from None
     except ValueError as exc:
@@ -748,7 +768,7 @@ def main(argv=None):
         if args.list_tasks:
             print(tasks.table())
             return 0
-        validate(args)
+        validate(args, explicit)
         torch.set_num_threads(args.threads)
         if args.eval or args.play:   # in tools/ (ppo.py imports nothing from tools/), with the same flags
             return run_tool("tools.evaluate" if args.eval else "tools.play", *argv)
