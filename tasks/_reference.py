@@ -119,14 +119,20 @@ def _add_preload(model, hjs, task, ref, side, grip, squeezes):
     part_bodies = hands.subtree_bodies(model, held_part(task, side)[0])
     for squeeze in PRELOAD_CHOICES:
         ref["ctrl"][:, hj.ctrl[hj.finger]] = np.clip(grip + squeeze * squeezes, hj.lower[hj.finger], hj.upper[hj.finger])
-        deepest = 0.0
-        for frame in range(0, len(grip), PRELOAD_CHECK_EVERY):
-            data.qpos[:] = scene_qpos(model, hjs, task, ref, frame)
-            kinematics_and_contacts(model, data)
-            deepest = max(deepest, deepest_penetration(model, data, hand_bodies, part_bodies))
-        if deepest <= PRELOAD_PENETRATION:
+        if _deepest_every_few_frames(model, data, hjs, task, ref, hand_bodies, part_bodies) <= PRELOAD_PENETRATION:
             break
     return squeeze
+
+
+def _deepest_every_few_frames(model, data, hjs, task, ref, links, part_bodies):
+    """The deepest penetration (m) of the bodies `links` into part_bodies with ref's targets on every
+    PRELOAD_CHECK_EVERY-th frame (the pre-load's check)."""
+    deepest = 0.0
+    for frame in range(0, len(ref["ctrl"]), PRELOAD_CHECK_EVERY):
+        data.qpos[:] = scene_qpos(model, hjs, task, ref, frame)
+        kinematics_and_contacts(model, data)
+        deepest = max(deepest, deepest_penetration(model, data, links, part_bodies))
+    return deepest
 
 
 def _add_preload_per_finger(model, hjs, task, ref, side, grip, squeezes):
@@ -147,12 +153,7 @@ def _add_preload_per_finger(model, hjs, task, ref, side, grip, squeezes):
         for squeeze in PRELOAD_CHOICES:
             ref["ctrl"][:, hj.ctrl[hj.finger][joints]] = np.clip(grip[:, joints] + squeeze, hj.lower[hj.finger][joints],
                                                                   hj.upper[hj.finger][joints])
-            deepest = 0.0
-            for frame in range(0, len(grip), PRELOAD_CHECK_EVERY):
-                data.qpos[:] = scene_qpos(model, hjs, task, ref, frame)
-                kinematics_and_contacts(model, data)
-                deepest = max(deepest, deepest_penetration(model, data, links, part_bodies))
-            if deepest <= PRELOAD_PENETRATION:
+            if _deepest_every_few_frames(model, data, hjs, task, ref, links, part_bodies) <= PRELOAD_PENETRATION:
                 break
         chosen.append(squeeze)
     return float(np.mean(chosen)) if chosen else 0.0

@@ -141,22 +141,22 @@ def floors(task, hand, episodes=16):
 
 
 def floors_markdown(hand_names, task_names, episodes=16):
-    """The floors table (Markdown lines): per hand x task the clean and demonstration replays' SR and
-    mean episode length from perturbed frame 0, their failure causes, and whether it is a benchmark."""
-    lines = [f"| hand | task | clean SR (>= {FLOOR_CLEAN_SR}) | demonstration SR (<= {FLOOR_DEMONSTRATION_SR}) | "
-             f"demonstration mean length s (>= {FLOOR_DEMONSTRATION_S}) | clean / demonstration failures | benchmark |",
-             "|---|---|---|---|---|---|---|"]
+    """The floors table, Markdown lines yielded as each row is measured: per hand x task the clean and
+    demonstration replays' SR and mean episode length from perturbed frame 0, their failure causes,
+    and whether it is a benchmark."""
+    yield (f"| hand | task | clean SR (>= {FLOOR_CLEAN_SR}) | demonstration SR (<= {FLOOR_DEMONSTRATION_SR}) | "
+           f"demonstration mean length s (>= {FLOOR_DEMONSTRATION_S}) | clean / demonstration failures | benchmark |")
+    yield "|---|---|---|---|---|---|---|"
     for hand in hand_names:
         for name in task_names:
             f = floors(name, hand, episodes)
             if "error" in f:
-                lines.append(f"| {hand} | {name} | - | - | - | does not build: {f['error']} | no |")
+                yield f"| {hand} | {name} | - | - | - | does not build: {f['error']} | no |"
                 continue
             clean, demo = f["clean"], f["demonstration"]
             causes = " / ".join(", ".join(f"{k} {v}" for k, v in r["failure_causes"].items()) or "-" for r in (clean, demo))
-            lines.append(f"| {hand} | {name} | {clean['success_frame0_perturbed']:.2f} | {demo['success_frame0_perturbed']:.2f} | "
-                         f"{demo['mean_length_s']:.2f} | {causes} | {'yes' if f['benchmark'] else 'no'} |")
-    return lines
+            yield (f"| {hand} | {name} | {clean['success_frame0_perturbed']:.2f} | {demo['success_frame0_perturbed']:.2f} | "
+                   f"{demo['mean_length_s']:.2f} | {causes} | {'yes' if f['benchmark'] else 'no'} |")
 
 
 def main(argv=None):
@@ -184,7 +184,8 @@ def main(argv=None):
             for value, valid, kind in [(h, HANDS, "hand") for h in hand_names] + [(t, tasks.names(), "task") for t in task_names]:
                 if value not in valid:
                     parser.error(f"unknown {kind} '{value}'; valid: {', '.join(valid)}")
-            print("\n".join(floors_markdown(hand_names, task_names, cli.episodes)))
+            for line in floors_markdown(hand_names, task_names, cli.episodes):
+                print(line, flush=True)
             return
         if cli.checkpoint:
             report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=cli.variant)
