@@ -31,7 +31,7 @@ def matched_fingertips(hj, side):
 def fit_fingertips(model, data, hj, sites, targets, q):
     """Finger joints q (J,) (the wrist entries stay) whose tip sites (M site ids) come nearest the
     targets (M, 3) in the world frame: damped least squares from q and, as a fit from one start can
-    stall in a local minimum (a thumb fitted the wrong way round), from RETARGET_RESTARTS; the fit
+    stall in a local minimum (Shadow's thumb on scoop_bowl), from RETARGET_RESTARTS; the fit
     with the smallest summed tip distance. Uses data's other joints as they are (the scene)."""
     fits = []
     for start in [q] + [_at_range_fraction(hj, q, f) for f in RETARGET_RESTARTS]:

@@ -102,7 +102,7 @@ def synthesise_targets(model, task, grasps):
                                          from_fit=grasp.start is not None, hold=grasp.hold)
         contact_ctrl[:, hj.ctrl[hj.wrist]] = ctrl[:, hj.ctrl[hj.wrist]]
         contact_ctrl[:, hj.ctrl[hj.finger]] = np.clip(grip, hj.lower[hj.finger], hj.upper[hj.finger])
-        add_preload = _add_preload if grasp.start is None else _add_preload_per_finger   # a retargeted grasp: per finger
+        add_preload = _add_preload if grasp.start is None else _add_preload_per_finger  # retargeted: per finger
         preload.append(add_preload(model, hjs, task, {**ref, "ctrl": ctrl}, side, grip, squeezes))
     ref["ctrl"], ref["contact_ctrl"] = ctrl, contact_ctrl  # with and without the pre-load
     ref["preload"] = np.array(preload)
@@ -238,12 +238,13 @@ def _part_geoms(model, part):
 
 
 def fingers_off_part(model, data, side, part, source_tip_dist):
-    """[(finger, source finger, gap m, nearest link, (3,) part-to-link vector)] of side's fingers whose source fingertip touches the
-    part (source_tip_dist (F,) of this hand's matched fingers, m) but which have no link within
-    CLOSED_REACH of it in data (at a closed grasp)."""
+    """[(finger, source finger, gap m, nearest link, (3,) part-to-link vector)] of side's fingers whose
+    source fingertip touches the part (source_tip_dist (F,) of this hand's matched fingers, m) but
+    which have no link within CLOSED_REACH of it in data (at a closed grasp)."""
     part_geoms = _part_geoms(model, part)
     off = []
-    for (finger, source_finger), dist in zip(matched_fingertips(hands.hand_joints(model, side), side)[0], source_tip_dist):
+    pairs = matched_fingertips(hands.hand_joints(model, side), side)[0]
+    for (finger, source_finger), dist in zip(pairs, source_tip_dist):
         gap, link, towards = _finger_gap(model, data, side, finger, part_geoms)
         if dist <= SOURCE_TOUCH and gap > CLOSED_REACH:
             off.append((finger, source_finger, gap, link, towards))
@@ -290,8 +291,8 @@ def _close_from_fit(model, data, task, side, in_palm, fit, tool_joint, source_ti
     start, hold, in_palm = fit.copy(), np.zeros(len(fit), bool), np.array(in_palm, float)
     for retry in (False, True):
         for _ in range(RETARGET_CLEARANCE_TRIES):
-            closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (), start=start, from_fit=True,
-                                 hold=hold)[0]
+            closed = close_grasp(model, task, side, in_palm, tool_joint if side == "rh" else (), start=start,
+                                 from_fit=True, hold=hold)[0]
             grasp_scene_at_home(model, data, task, side, in_palm)
             hj.set_fingers(data.qpos, closed)
             kinematics_and_contacts(model, data)
@@ -302,7 +303,7 @@ def _close_from_fit(model, data, task, side, in_palm, fit, tool_joint, source_ti
         off = fingers_off_part(model, data, side, part, source_tip_dist)
         if retry or not off:
             return start, hold, in_palm, off
-        for finger in {o[0] for o in off}:
+        for finger in dict.fromkeys(o[0] for o in off):  # each finger once, in the hand's order
             start = _bring_onto_part(model, data, hj, side, finger, part, start)
             hold |= np.array([name.startswith(f"{side}_{finger}_") for name in hj.finger_names])
         grasp_scene_at_home(model, data, task, side, in_palm)
@@ -337,7 +338,8 @@ def _fit_grasp(model, data, task, side, source, source_palm, label):
         start, hold, in_palm, off = _close_from_fit(model, data, task, side, in_palm, fit, tool_joint, source_tip_dist)
         if not off:
             break
-        in_palm[:3] += max(off, key=lambda o: o[2])[4]  # the part towards the finger furthest off (palm axes = world axes here)
+        # The part towards the finger furthest off (in the grasp scene the palm axes are the world axes).
+        in_palm[:3] += max(off, key=lambda o: o[2])[4]
     check_grasp_closes(model, data, label, side, part, source_tip_dist)
     return Grasp(in_palm, start, hold)
 
