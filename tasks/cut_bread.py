@@ -139,7 +139,7 @@ def variant(tool_scale=1.0, object_scale=1.0):
         motion=sawing_motion(edge_depth, t * KNIFE_Y_AT_CUT, cut, loaf_centre + IDENTITY),
         # Allegro's stiff four-finger grip holds the knife through the errors at 1 (its replay succeeds
         # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s (docs/hands.md).
-        hand_error_scale={"allegro": 1.25, "shadow": 0.5},
+        hand_error_scale={"allegro": 1.25, "shadow": 0.75},
     )
 
 
