@@ -138,7 +138,8 @@ def variant(tool_scale=1.0, object_scale=1.0):
         object_in_palm=(loaf_in_palm_x, 0.0, -(0.012 - 0.0005) - loaf_half[2]) + IDENTITY,
         motion=sawing_motion(edge_depth, t * KNIFE_Y_AT_CUT, cut, loaf_centre + IDENTITY),
         # Allegro's stiff four-finger grip holds the knife through the errors at 1 (its replay succeeds
-        # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s (docs/hands.md).
+        # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s. Shadow's MLP
+        # learns nothing from frame 0 at 1 and 0.77 at 0.75; at 0.5 its replay succeeds (docs/hands.md).
         hand_error_scale={"allegro": 1.25, "shadow": 0.75},
     )
 
