@@ -2556,7 +2556,7 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     assert exit_.value.code == 2 and "checkpoint not found" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_:
         replay_tool.main([])
-    assert exit_.value.code == 2 and "give a TASK or --checkpoint" in capsys.readouterr().err
+    assert exit_.value.code == 2 and "give a TASK, --checkpoint RUN/checkpoint.pt or --floors" in capsys.readouterr().err
 
 
 # ---- drawing: tools/draw.py (SVG charts, PNG and APNG) ----
