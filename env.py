@@ -97,11 +97,8 @@ def _decay(scale, error):
 
 def _layout(*fields):
     """Named feature layout: [(name, size)] -> ({name: slice}, total size)."""
-    slices, start = {}, 0
-    for name, size in fields:
-        slices[name] = slice(start, start + size)
-        start += size
-    return slices, start
+    ends = np.cumsum([0] + [size for _, size in fields]).tolist()
+    return {name: slice(a, b) for (name, _), a, b in zip(fields, ends, ends[1:])}, ends[-1]
 
 
 def link_layout(tokens=TOKEN_LAYOUTS[0]):
@@ -200,8 +197,7 @@ def derive_graph(model, task, tokens=TOKEN_LAYOUTS[0]):
     for k, s in enumerate(SIDES):
         token_type += [2 * k] + [2 * k + 1] * sum(n.startswith(s) for n in links)
         token_node += [palms[k]] + [i for i, n in enumerate(links) if n.startswith(s)]
-    token_type += [4, 5]
-    token_node += [tool, obj]
+    token_type, token_node = token_type + [4, 5], token_node + [tool, obj]
     right = hands.hand_joints(model, SIDES[0])
     link_dim, state_dim = link_layout(tokens)[1], state_layout(len(right.names), len(right.fingers), tokens)[1]
     type_dim = {"rh_state": state_dim, "rh_link": link_dim, "lh_state": state_dim, "lh_link": link_dim,
@@ -498,8 +494,7 @@ class Env:
         sensordata = self._sensordata[rows]
         found = sensordata[:, self.found_adr] > 0  # (B, P) contacts of the current state
         force_vec = sensordata[:, self.force_index]  # (B, P, 3) net force (world frame), newtons
-        force = norm3(force_vec)  # (B, P), applied in the last substep
-        self._force[rows] = force
+        self._force[rows] = force = norm3(force_vec)  # (B, P), applied in the last substep
         nxt = np.minimum(self.frame[rows] + 1, self.num_frames - 1)
         return {"qpos": self._qpos[rows], "qvel": self._qvel[rows], "nxt": nxt, "pos": pos, "mat": mat,
                 "vel": vel, "found": found, "force": force, "force_vec": force_vec,

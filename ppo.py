@@ -579,10 +579,9 @@ def all_sum_(tensor):
 
 def all_reduce_float(value, op=dist.ReduceOp.SUM):
     """A number summed (or with op=MAX: the largest) over ranks."""
-    if not dist.is_initialized():
-        return float(value)
     t = torch.tensor([float(value)], dtype=torch.float64)
-    dist.all_reduce(t, op=op)
+    if dist.is_initialized():
+        dist.all_reduce(t, op=op)
     return float(t[0])
 
 
@@ -605,18 +604,6 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def number_type(kind, low, high):
-    """An argparse type: a finite `kind` (int or float) in [low, high] (high None: unbounded)."""
-    def parse(text):
-        value = kind(text)            # ValueError: argparse's "invalid int value: 'x'"
-        if not math.isfinite(value) or value < low or (high is not None and value > high):
-            raise argparse.ArgumentTypeError(f"must be from {low} to {high}; got {text}" if high is not None
-                                             else f"must be {low} or more; got {text}")
-        return value
-    parse.__name__ = kind.__name__
-    return parse
-
-
 def parse_args(argv=None):
     """Args from the command line, and the names of the flags the user gave."""
     parser = OneLineParser(description=__doc__.split("\n")[0])
@@ -625,8 +612,6 @@ def parse_args(argv=None):
         text = f"{meta['help']} (default: {f.default!r})".replace("%", "%%")   # argparse %-formats help
         if isinstance(f.default, bool):
             parser.add_argument(option, action="store_const", const=True, default=None, help=text)
-        elif meta["range"][0] is not None:
-            parser.add_argument(option, type=number_type(type(f.default), *meta["range"]), default=None, help=text)
         else:
             parser.add_argument(option, type=type(f.default), choices=meta["choices"], default=None, help=text)
     given = {k: v for k, v in vars(parser.parse_args(argv)).items() if v is not None}
@@ -639,16 +624,19 @@ def check_choice(kind, value, valid):
         raise UsageError(f"unknown {kind} '{value}'; valid {plural}: {', '.join(valid)}")
 
 
-def validate(args, explicit=None):
-    """What argparse cannot check alone, one line each (exit code 2), before anything is written.
-    explicit: the flags given (None: all of them, e.g. a checkpoint's Args)."""
+def validate(args):
+    """What argparse cannot check alone, one line each (exit code 2), before anything is written."""
     if args.task.endswith(".npz") and not os.path.isfile(args.task):
         raise UsageError(f"reference file not found: {args.task}")
     if not args.task.endswith(".npz") and args.task not in tasks.names():
         raise UsageError(f"unknown task '{args.task}'; valid tasks: {', '.join(tasks.names())} (or a reference .npz)")
-    for f in dataclasses.fields(Args):   # choices again: Args may come from a checkpoint, not argparse
+    for f in dataclasses.fields(Args):   # choices and ranges again: Args may come from a checkpoint, not argparse
+        value, (low, high) = getattr(args, f.name), f.metadata["range"]
         if f.metadata["choices"]:
-            check_choice({"tokens": "token layout"}.get(f.name, f.name), getattr(args, f.name), f.metadata["choices"])
+            check_choice({"tokens": "token layout"}.get(f.name, f.name), value, f.metadata["choices"])
+        if low is not None and not (math.isfinite(value) and low <= value and (high is None or value <= high)):
+            bound = f"from {low} to {high}" if high is not None else f"{low} or more"
+            raise UsageError(f"argument --{f.name.replace('_', '-')}: must be {bound}; got {value}")
     if args.steps == 0 and args.minutes == 0:
         raise UsageError("--steps and --minutes are both 0: give at least one budget")
     if args.lr > args.lr_max:
@@ -659,22 +647,8 @@ def validate(args, explicit=None):
         raise UsageError("--precision bf16 is PhysGraph's CPU autocast path; with --device cuda use fp32 or auto")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device here; use --device cpu")
-    if args.variant:
-        check_variant(args, task_known=explicit is None or "task" in explicit)
-
-
-def check_variant(args, task_known=True):
-    """--variant: for --eval or --play, of a named task, its parameters and values valid for that task (one
-    line each). Without task_known (--eval CKPT without --task) the checkpoint's task is checked on loading."""
-    if not (args.eval or args.play):
+    if args.variant and not (args.eval or args.play):   # checked against its task in tools/evaluate.py
         raise UsageError("--variant is for evaluation (--eval or --play): a run trains on its task itself")
-    if args.task.endswith(".npz"):
-        raise UsageError(f"--variant needs a task name, not a reference file ({args.task})")
-    try:
-        if task_known:
-            tasks.get(args.task, args.variant)
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
 
 
 # ---- Precision and provenance: what a number depends on besides the flags -------------------------
@@ -768,7 +742,7 @@ def main(argv=None):
         if args.list_tasks:
             print(tasks.table())
             return 0
-        validate(args, explicit)
+        validate(args)
         torch.set_num_threads(args.threads)
         if args.eval or args.play:   # in tools/ (ppo.py imports nothing from tools/), with the same flags
             return run_tool("tools.evaluate" if args.eval else "tools.play", *argv)

@@ -939,7 +939,7 @@ def test_bad_variants_are_one_line_errors_naming_them(name, variant, message):
     assert message in str(error.value) and "\n" not in str(error.value)
 
 
-def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
+def test_variant_flags_exit_2_with_one_line(capfd, monkeypatch, tmp_path):
     """ppo.py --eval, tools.replay and bench.py table --zero-shot: a bad variant (or --variant without
     evaluation) is one line and exit code 2, as is a variant whose reference fails its penetration check."""
     (tmp_path / "ref.npz").write_bytes(b"")
@@ -949,15 +949,15 @@ def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
             (["--eval", "x.pt", "--task", str(tmp_path / "ref.npz"), "--variant", "tool_scale=0.8"],
              "--variant needs a task name, not a reference file")):
         assert ppo.main(argv) == 2
-        err = capsys.readouterr().err
+        err = capfd.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
     args, explicit = ppo.parse_args(["--eval", "x.pt", "--variant", "tool_scale=0.8"])   # the checkpoint's task decides
-    ppo.validate(args, explicit)
+    evaltool.check_variant(args, task_known="task" in explicit)
     with pytest.raises(ppo.UsageError, match="unknown variant parameter 'tool_scale' of spread_bread"):
-        ppo.validate(args)                                                                # ... as when it is loaded
+        evaltool.check_variant(args)                                                 # ... as when it is loaded
     with pytest.raises(SystemExit) as exit_:
         replay_tool.main(["scoop_bowl", "--variant", "object_scale=-2"])
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert exit_.value.code == 2 and "object_scale must be a positive number" in err
     assert len(err.strip().splitlines()) == 1
     table = ["table", "--tasks", "cut_bread,scoop_bowl", "--out", str(tmp_path), "--dry-run"]
@@ -965,7 +965,7 @@ def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
                            (["--zero-shot", "--variant", "spoon=1"], "unknown variant parameter 'spoon' of cut_bread"),
                            (["--zero-shot", "--variant", "error_seed=0"], "error_seed=0 is cut_bread itself")):
         assert bench.main(table + extra) == 2
-        err = capsys.readouterr().err
+        err = capfd.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
     overlap = "reference of cut_bread@tool_scale=3.0/artimano: rh_index3 and knife_handle overlap by 9.0 mm at frame 0"
 
@@ -974,7 +974,7 @@ def test_variant_flags_exit_2_with_one_line(capsys, monkeypatch, tmp_path):
     monkeypatch.setattr(tasks, "load_reference", failing_check)
     with pytest.raises(SystemExit) as exit_:
         replay_tool.main(["cut_bread", "--variant", "tool_scale=3"])
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert exit_.value.code == 2 and err.strip() == f"error: {overlap}"
     with pytest.raises(ppo.UsageError, match=re.escape(overlap)):
         ppo.open_env(ppo.Args(task="cut_bread", variant="tool_scale=3", eval="x.pt"), num_envs=1)

@@ -52,6 +52,7 @@ def load_for_eval(path, args, explicit=()):
     saved = ppo.Args(**{**ckpt["args"], **overrides, "eval": args.eval, "play": args.play, "device": args.device,
                         "eval_episodes": args.eval_episodes, "threads": args.threads, "variant": args.variant})
     ppo.validate(saved)
+    check_variant(saved)
     saved = dataclasses.replace(saved, precision=ppo.resolve_precision(saved.precision, args.device)[0])
     env = ppo.open_env(saved, num_envs=1)
     ppo.check_compatible(ckpt, saved, env, path, other_task_ok="task" in explicit)
@@ -175,13 +176,26 @@ def evaluate_run(run_dir, argv=()):
         write_curve(run_dir, args)
 
 
+def check_variant(args, task_known=True):
+    """--variant of a named task: its parameters and values valid for that task (one line each). Without
+    task_known (--eval CKPT without --task) the checkpoint's task is checked in load_for_eval."""
+    if args.variant and args.task.endswith(".npz"):
+        raise ppo.UsageError(f"--variant needs a task name, not a reference file ({args.task})")
+    try:
+        if args.variant and task_known:
+            tasks.get(args.task, args.variant)
+    except ValueError as exc:
+        raise ppo.UsageError(str(exc)) from None
+
+
 def checkpoint_flags(argv, flag, usage):
     """ppo.py's flags of a tool that acts on the checkpoint named by --FLAG, checked as ppo.py checks
     them, the torch threads set. Returns (Args, the names of the flags given)."""
     args, explicit = ppo.parse_args(argv)
     if not getattr(args, flag):
         raise ppo.UsageError(usage)
-    ppo.validate(args, explicit)
+    ppo.validate(args)
+    check_variant(args, task_known="task" in explicit)
     torch.set_num_threads(args.threads)
     return args, explicit
 
