@@ -24,8 +24,8 @@ several sections share are in conftest.py.
    at 1 for every policy, the token layout, --layers, --prior-scale, --no-contact-bias, run
    folders), checkpoints and resume (every state exactly, the budget over the whole run, Ctrl-C,
    checkpoints of another run refused), every bad flag exits with code 2 in one line, the
-   precision flags, the import graph, and a minute of PhysGraph training that beats its
-   learning-rate-0 control and the noisy replay.
+   precision flags, the import graph, and half a minute of PhysGraph training that beats its
+   untrained control (its initial weights, its trained normaliser) and the noisy replay.
 4. The tooling: tools/evaluate.py (the evaluation table, the curve checks, a golden run),
    zero-shot evaluation, the replay tool, SVG and PNG drawing, the bench.py table runner and its
    statistics, the run report, --play, bench.py bias.
@@ -943,12 +943,13 @@ def test_variant_flags_exit_2_with_one_line(capfd, monkeypatch, tmp_path):
     """ppo.py --eval, tools.replay and bench.py table --zero-shot: a bad variant (or --variant without
     evaluation) is one line and exit code 2, as is a variant whose reference fails its penetration check."""
     (tmp_path / "ref.npz").write_bytes(b"")
-    for argv, message in (
-            (["--eval", "x.pt", "--task", "cut_bread", "--variant", "handle=2"], "unknown variant parameter 'handle'"),
-            (["--task", "cut_bread", "--variant", "tool_scale=0.8"], "--variant is for evaluation (--eval or --play)"),
-            (["--eval", "x.pt", "--task", str(tmp_path / "ref.npz"), "--variant", "tool_scale=0.8"],
+    for main, argv, message in (   # ppo.py --eval runs tools.evaluate with its flags
+            (evaltool.main, ["--eval", "x.pt", "--task", "cut_bread", "--variant", "handle=2"],
+             "unknown variant parameter 'handle'"),
+            (ppo.main, ["--task", "cut_bread", "--variant", "tool_scale=0.8"], "--variant is for evaluation (--eval or --play)"),
+            (evaltool.main, ["--eval", "x.pt", "--task", str(tmp_path / "ref.npz"), "--variant", "tool_scale=0.8"],
              "--variant needs a task name, not a reference file")):
-        assert ppo.main(argv) == 2
+        assert main(argv) == 2
         err = capfd.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
     args, explicit = ppo.parse_args(["--eval", "x.pt", "--variant", "tool_scale=0.8"])   # the checkpoint's task decides
@@ -2165,15 +2166,35 @@ def test_checkpoint_for_another_policy_graph_or_hand_is_refused(tiny_run, tmp_pa
 
 # ---- command line and bad input ----
 
+HELP_COMMANDS = ([["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in ("env", "params", "policy", "train", "bias",
+                                                                                 "all", "table")]
+                 + [["-m", "tools.report"], ["-m", "tools.rollout"]])
+HELP_SCRIPT = """
+import contextlib, io, json, runpy, sys
+for command in json.loads(sys.argv[1]):
+    out, err, code = io.StringIO(), io.StringIO(), None
+    sys.argv = [command[1] if command[0] == "-m" else command[0], *command[2 if command[0] == "-m" else 1:], "--help"]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            runpy.run_module(command[1], run_name="__main__", alter_sys=True) if command[0] == "-m" else \
+                runpy.run_path(command[0], run_name="__main__")
+        except SystemExit as exc:
+            code = exc.code
+    print(json.dumps([command, code, out.getvalue()[:6], err.getvalue()]))
+"""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("command", [["ppo.py"], ["bench.py"]] + [["bench.py", what] for what in
-                                     ("env", "params", "policy", "train", "bias", "all", "table")]
-                         + [["-m", "tools.report"], ["-m", "tools.rollout"]])
-def test_help_prints_and_exits_0(command):
-    """--help of ppo.py, bench.py and each bench.py subcommand: its usage on stdout, exit 0."""
-    done = subprocess.run([sys.executable, *command, "--help"], cwd=os.path.dirname(os.path.abspath(__file__)),
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and done.stdout.startswith("usage:") and not done.stderr, done.stderr
+def test_help_prints_and_exits_0():
+    """--help of ppo.py, bench.py, each bench.py subcommand and the tools: its usage on stdout, exit 0.
+    Each runs as `python X --help` would (runpy, as __main__), all in one fresh process."""
+    done = subprocess.run([sys.executable, "-c", HELP_SCRIPT, json.dumps(HELP_COMMANDS)], capture_output=True,
+                          text=True, timeout=300, cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert done.returncode == 0, done.stderr
+    results = [json.loads(line) for line in done.stdout.splitlines()]
+    assert [r[0] for r in results] == HELP_COMMANDS
+    for command, code, start, err in results:
+        assert code == 0 and start == "usage:" and not err, (command, code, start, err)
 
 
 def test_command_line_exit_code():
@@ -2383,25 +2404,27 @@ def test_no_function_of_the_three_modules_is_over_60_lines():
 # ---- training beats its controls ----
 
 @pytest.mark.slow
-def test_physgraph_training_beats_its_lr0_control_and_the_noisy_replay(tmp_path):
-    """The default PhysGraph policy, 16,384 env steps of PPO (about a minute) on cut_bread, whose
+def test_physgraph_training_beats_its_untrained_control_and_the_noisy_replay(tmp_path):
+    """The default PhysGraph policy, 16,384 env steps of PPO (about half a minute) on cut_bread, whose
     reference replay holds the knife but loses it under the training's action noise. Against a
-    control (the same run with learning rate 0; one epoch, since with lr 0 epochs change nothing)
-    and the noisy replay, over 32 random starts with sampled actions, the trained policy's SR and
-    episode return (the env's own reward, no bootstrapped values) are higher. Measured on the
-    clean reference: seed 0, 20,480 steps, evaluation seeds 1234 / 99: SR trained 0.72 / 0.72,
-    control 0.09 / 0.09, noisy replay 0.09 / 0.16, return 1999 against 528 (noisy replay); seed 1,
-    16,384 steps: SR 0.78 / 0.13 / 0.09, return 2256 / 501 / 578. Margins: SR 0.25, return 1.3x."""
-    common = ["--task", "cut_bread", "--reference", "clean", "--envs", "64", "--steps", "16384", "--minutes", "0",
-              "--no-eval"]
-    trained = ppo.train(ppo.parse_args(common + ["--out", str(tmp_path / "trained")])[0])
-    control = ppo.train(ppo.parse_args(common + ["--lr", "0", "--lr-max", "0", "--epochs", "1",
-                                                 "--out", str(tmp_path / "control")])[0])
-    assert trained["state"]["env_steps"] == control["state"]["env_steps"] == 16384
-    args = ppo.Args(task="cut_bread", reference="clean")
+    control (the run's own initial weights with its trained observation normaliser: what the run
+    learnt is in its weights, not in its input statistics) and the noisy replay, over 32 random
+    starts with sampled actions, the trained policy's SR and episode return (the env's own reward,
+    no bootstrapped values) are higher. Measured (seed 0, evaluation seed 1234): SR trained 0.69,
+    control 0.09, noisy replay 0.09; return 1957 against 540 and 570. Margins: SR 0.25, return 1.3x."""
+    args = ppo.parse_args(["--task", "cut_bread", "--reference", "clean", "--envs", "64", "--steps", "16384",
+                           "--minutes", "0", "--no-eval", "--out", str(tmp_path / "trained")])[0]
+    trained = ppo.train(args)
+    assert trained["state"]["env_steps"] == 16384
     policy = trained["policy"].eval()
-    result = {name: evaltool.evaluate(p.eval(), args, episodes=32, random_start=True, sample=True)
-              for name, p in (("trained", policy), ("control", control["policy"]),
+    torch.manual_seed(args.seed)   # as setup_run before make_learner: the run's initial weights
+    control = ppo.make_policy(args.policy, ppo.open_env(args, num_envs=1), **ppo.policy_options(args))
+    control.load_state_dict({**policy.state_dict(), **dict(control.named_parameters())})
+    assert control.token_norm.count > 0 and torch.equal(control.token_norm.mean, policy.token_norm.mean)
+    assert not torch.equal(control.log_std, policy.log_std)           # the weights are the untrained ones
+    result = {name: evaltool.evaluate(p.eval(), ppo.Args(task="cut_bread", reference="clean"), episodes=32,
+                                      random_start=True, sample=True)
+              for name, p in (("trained", policy), ("control", control),
                               ("noisy replay", evaltool.ReplayPolicy(policy.log_std)))}
     for floor in ("control", "noisy replay"):
         assert result["trained"]["success"] >= result[floor]["success"] + 0.25, result
@@ -2432,12 +2455,12 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
     """Training saves the weights at 1/4, 1/2, 3/4 of the budget; after training tools/evaluate.py
     writes curve.csv (SR from perturbed frame 0 of each, and of the final checkpoint); the same run
     without the checks writes the same progress.csv (but its clock) and weights. A resumed run drops
-    the snapshots its checkpoint does not hold; a folder trained again on purpose gets its own curve."""
+    the snapshots its checkpoint does not hold; a folder trained again on purpose drops the former run's."""
     runs = {}
-    for episodes in ("0", "2"):
+    for episodes in ("0", "2"):   # with 2: the fixed-seed run of GOLDEN_CURVE_E_T and GOLDEN_EVALUATION (below)
         out = str(tmp_path / f"curve{episodes}")
-        assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", episodes, "--no-report",
-                                "--out", out]) == 0
+        assert ppo.main(TINY + ["--policy", "nobias", "--task", "cut_bread", "--steps", "96", "--curve-episodes", episodes,
+                                "--no-report", "--threads", "1", "--physics-threads", "1", "--out", out]) == 0
         with open(os.path.join(out, "progress.csv")) as f:
             rows = [{k: v for k, v in r.items() if k not in ("steps_per_s", "seconds")} for r in csv.DictReader(f)]
         runs[episodes] = (rows, torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)["policy"], out)
@@ -2452,15 +2475,16 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
     # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
     assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
     assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
+    assert [float(r["E_t"]) for r in curve] == GOLDEN_CURVE_E_T   # as the in-loop checks of ppo.py at bec4df9
+    rows = json.load(open(os.path.join(run, "evaluation.json")))["rows"]
+    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
     ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
     ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
     torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
     assert ppo.main(["--resume", run, "--no-eval"]) == 0            # nothing left to train
     assert sorted(f for f in os.listdir(run) if f.startswith("snapshot")) == ["snapshot_1of4.pt"]
-    assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--curve-episodes", "1", "--no-report", "--overwrite",
-                            "--out", run]) == 0
-    with open(os.path.join(run, "curve.csv")) as f:
-        assert [r["episodes"] for r in csv.DictReader(f)] == ["1"] * 4
+    assert ppo.main(TINY + ["--policy", "nobias", "--steps", "96", "--no-eval", "--overwrite", "--out", run]) == 0
+    assert not any(os.path.exists(os.path.join(run, f)) for f in ("curve.csv", "evaluation.json", "snapshot_1of4.pt"))
 
 
 # curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
@@ -2477,22 +2501,6 @@ GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
     ("sampled", "policy", "random", 1.0, 0.3107483774293578, 0.164205818511927),
     ("sampled", "replay", "frame0", 0.5, 0.6872678912258636, 0.45503881319958045),
     ("sampled", "replay", "random", 1.0, 0.3114340886800884, 0.1559354000857805)]
-
-
-@pytest.mark.slow
-def test_the_evaluation_after_training_prints_what_the_in_loop_checks_printed(tmp_path):
-    """The evaluation moved out of the training loop into its own process (tools/evaluate.py, from
-    snapshot checkpoints): a fixed-seed run's curve.csv and evaluation.json are the numbers that the
-    in-loop checks wrote for the same run."""
-    out = str(tmp_path / "golden")
-    assert ppo.main(["--envs", "4", "--horizon", "8", "--minibatch", "16", "--epochs", "1", "--eval-episodes", "2",
-                     "--checkpoint-every", "1", "--policy", "nobias", "--task", "cut_bread", "--steps", "96",
-                     "--curve-episodes", "2", "--no-report", "--threads", "1", "--physics-threads", "1",
-                     "--out", out]) == 0
-    with open(os.path.join(out, "curve.csv")) as f:
-        assert [float(r["E_t"]) for r in csv.DictReader(f)] == GOLDEN_CURVE_E_T
-    rows = json.load(open(os.path.join(out, "evaluation.json")))["rows"]
-    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
 
 
 # ---- zero-shot evaluation ----

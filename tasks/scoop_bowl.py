@@ -275,6 +275,9 @@ def variant(tool_scale=1.0, object_scale=1.0):
         tool_xml=spoon.xml, object_xml=bowl.xml, tool_name="spoon", object_name="bowl", duration=DURATION,
         tool_in_palm=(0.075, 0.0, -(PALM_HALF_THICKNESS + spoon.handle_half[2]) - 0.0002) + IDENTITY,
         object_in_palm=bowl_in_left_palm(bowl), motion=scoop_motion(spoon, bowl, sweep_ends(spoon, bowl)),
+        # Shadow's MLP learns nothing from frame 0 at 1; at 0.75 its curve reaches 0.75 at half the budget
+        # (the demonstration replay still fails, 1.7 s); at 0.5 the replay succeeds 0.44 (docs/hands.md).
+        hand_error_scale={"shadow": 0.75},
         close=RIGHT_THUMB_CLOSE,
     )
 
