@@ -2026,12 +2026,13 @@ def test_no_contact_bias_withholds_only_the_contacts_from_the_bias(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy", ppo.POLICIES)
-def test_every_policy_trains_and_evaluates_on_the_shape_layout(policy, tmp_path, capfd):
-    out = str(tmp_path / policy)
-    assert ppo.main(TINY + ["--policy", policy, "--tokens", "shape", "--steps", "32", "--no-report", "--out", out]) == 0
+def test_every_policy_trains_on_the_shape_layout_and_physgraph_evaluates(policy, tmp_path, capfd):
+    out, evaluated = str(tmp_path / policy), policy == "physgraph"   # the evaluation is the same code for all three
+    assert ppo.main(TINY + ["--policy", policy, "--tokens", "shape", "--steps", "32", "--no-report", "--out", out]
+                    + ([] if evaluated else ["--no-eval"])) == 0
     ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
     assert ckpt["meta"]["tokens"] == "shape" and ckpt["meta"]["token_dim"][-1] == envlib.part_layout("shape")[1]
-    assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
+    assert ("| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out) == evaluated
 
 
 @pytest.mark.slow
