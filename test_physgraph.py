@@ -1970,7 +1970,7 @@ def test_every_policy_trains_on_release_tokens_its_first_ratios_are_one_and_the_
     if policy == "mlp":
         assert env.flat_dim == envlib.Env("spread_bread", num_envs=1, tokens="current").flat_dim - 2 * (env.num_links - 4 * len(env.fingers))
     capfd.readouterr()
-    assert ppo.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
+    assert evaltool.main(["--eval", os.path.join(out, "checkpoint.pt"), "--tokens", "current", "--eval-episodes", "1"]) == 2
     assert "is for tokens 'release', not 'current'" in capfd.readouterr().err
 
 
@@ -2150,13 +2150,13 @@ def test_checkpoint_for_another_policy_graph_or_hand_is_refused(tiny_run, tmp_pa
     """A checkpoint of another policy or node structure (--eval) or of another hand (--resume):
     exit code 2 and one line naming what differs, not a shape mismatch traceback."""
     path = os.path.join(tiny_run, "checkpoint.pt")
-    assert ppo.main(["--eval", path, "--policy", "physgraph"]) == 2
+    assert evaltool.main(["--eval", path, "--policy", "physgraph"]) == 2
     err = capfd.readouterr().err.strip()
     assert "is for policy 'mlp', not 'physgraph'" in err and len(err.splitlines()) == 1
     ckpt = torch.load(path, weights_only=False)
     other_graph = dict(ckpt, meta={**ckpt["meta"], "node_names": ckpt["meta"]["node_names"][:-1]})
     torch.save(other_graph, tmp_path / "graph.pt")
-    assert ppo.main(["--eval", str(tmp_path / "graph.pt")]) == 2
+    assert evaltool.main(["--eval", str(tmp_path / "graph.pt")]) == 2
     assert "has another node structure (hand links, token or action sizes) than task spread_bread" in capfd.readouterr().err
     run = tmp_path / "other_task"
     run.mkdir()
@@ -2296,7 +2296,7 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capfd):
     del ckpt["provenance"], ckpt["args"]["tokens"]
     torch.save(ckpt, path)
     capfd.readouterr()
-    assert ppo.main(["--eval", path]) == 2
+    assert evaltool.main(["--eval", path]) == 2
     err = capfd.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "older ones are not read" in err
 
@@ -2443,6 +2443,7 @@ def test_physgraph_training_beats_its_untrained_control_and_the_noisy_replay(tmp
 
 @pytest.mark.slow
 def test_eval_prints_the_table(tiny_run, capfd):
+    """ppo.py --eval runs tools.evaluate in a process of its own (the other tests call tools.evaluate's main)."""
     assert ppo.main(["--eval", os.path.join(tiny_run, "checkpoint.pt"), "--eval-episodes", "2"]) == 0
     out = capfd.readouterr().out
     assert "| actions | start | SR |" in out
@@ -2522,7 +2523,7 @@ def test_zero_shot_variant_has_the_node_structure_of_its_training_task(variant):
 @pytest.mark.slow
 def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
     path = os.path.join(tiny_run, "checkpoint.pt")
-    assert ppo.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
+    assert evaltool.main(["--eval", path, "--task", "scoop_bowl", "--eval-episodes", "1"]) == 0
     out = capfd.readouterr().out
     assert "zero-shot: a policy trained on spread_bread, evaluated on scoop_bowl" in out
     assert "| zero-action replay | frame 0 (perturbed) |" in out
@@ -2846,7 +2847,7 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
     own = ["--envs", tiny["--envs"], "--eval-episodes", tiny["--eval-episodes"]]
     ppo_flags = [x for flag in ("--horizon", "--minibatch", "--epochs", "--curve-episodes") for x in (flag, tiny[flag])]
     argv = ["table", "--tasks", "cut_bread", "--policies", "nobias,mlp", "--seeds", "0", "--steps", "128",
-            "--out", str(tmp_path / "table"), *own, "--", *ppo_flags]
+            "--out", str(tmp_path / "table"), *own, "--", *ppo_flags, "--no-report"]   # the report: its own tests
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
     assert "0 finished, 0 to continue, 2 to train" in out and "[2/2 done]" in out
