@@ -2174,10 +2174,13 @@ HELP_SCRIPT = """
 import contextlib, io, json, runpy, sys
 for command in json.loads(sys.argv[1]):
     out, err, code = io.StringIO(), io.StringIO(), None
-    sys.argv = [command[1] if command[0] == "-m" else command[0], *command[2 if command[0] == "-m" else 1:], "--help"]
+    module = command[1] if command[0] == "-m" else None
+    sys.argv = [module or command[0], *command[2 if module else 1:], "--help"]
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
-            runpy.run_module(command[1], run_name="__main__", alter_sys=True) if command[0] == "-m" else \
+            if module:
+                runpy.run_module(module, run_name="__main__", alter_sys=True)
+            else:
                 runpy.run_path(command[0], run_name="__main__")
         except SystemExit as exc:
             code = exc.code

@@ -179,13 +179,15 @@ def evaluate_run(run_dir, argv=()):
 def check_variant(args, task_known=True):
     """--variant of a named task: its parameters and values valid for that task (one line each). Without
     task_known (--eval CKPT without --task) the checkpoint's task is checked in load_for_eval."""
-    if args.variant and args.task.endswith(".npz"):
+    if not args.variant:
+        return
+    if args.task.endswith(".npz"):
         raise ppo.UsageError(f"--variant needs a task name, not a reference file ({args.task})")
-    try:
-        if args.variant and task_known:
+    if task_known:
+        try:
             tasks.get(args.task, args.variant)
-    except ValueError as exc:
-        raise ppo.UsageError(str(exc)) from None
+        except ValueError as exc:
+            raise ppo.UsageError(str(exc)) from None
 
 
 def checkpoint_flags(argv, flag, usage):
