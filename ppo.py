@@ -15,6 +15,7 @@ checkpoint, the PPO maths small pure functions beside it; then the evaluation (t
 and the report (tools/report.py) in processes of their own. Why each stage is so: docs/training.md.
 """
 import argparse
+import contextlib
 import csv
 import dataclasses
 import io
@@ -389,7 +390,8 @@ def setup_run(args):
     device = torch.device(f"cuda:{os.environ.get('LOCAL_RANK', '0')}" if args.device == "cuda" else args.device)
     args = dataclasses.replace(args, precision=precision)        # the checkpoint keeps what ran
     torch.manual_seed(args.seed)                       # the same initial weights on every rank
-    run_dir = args.resume or args.out or default_run_dir(args)
+    run_dir = args.resume or args.out or os.path.join(   # the name bench.py table gives the run
+        "runs", f"{task_label(args.task)}_{args.hand}_{args.policy}_s{args.seed}")
     if not args.resume and not args.overwrite and os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
         raise UsageError(f"{run_dir} already holds a trained run: continue it with --resume {run_dir}, train "
                          f"elsewhere with --out DIR, or replace it with --overwrite")
@@ -671,17 +673,13 @@ def resolve_precision(precision, device="cpu"):
 
 def provenance(args, precision_why=""):
     """Code ('+dirty': tracked files differ from the commit), libraries, machine, threads, precision."""
-    try:   # --exclude=*: the commit itself, never a tag's name
-        done = subprocess.run(["git", "describe", "--always", "--abbrev=12", "--dirty=+dirty", "--exclude=*"],
-                              cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True, timeout=10)
-        commit = (done.returncode == 0 and done.stdout.strip()) or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
-    except OSError:
-        cpu = None
+    commit, cpu = "unknown", None
+    with contextlib.suppress(OSError, subprocess.SubprocessError):   # --exclude=*: the commit, never a tag's name
+        commit = subprocess.run(["git", "describe", "--always", "--abbrev=12", "--dirty=+dirty", "--exclude=*"],
+                                cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip() or "unknown"
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
     return {"commit": commit, "python": platform.python_version(), "torch": torch.__version__,
             "mujoco": envlib.mujoco.__version__, "numpy": np.__version__,
             "cpu": cpu or platform.processor() or platform.machine() or "unknown",
@@ -724,11 +722,6 @@ def open_env(args, **kwargs):
 def task_label(task):
     """A task name, or a reference file's name without folder and extension."""
     return os.path.splitext(os.path.basename(task))[0] if task.endswith(".npz") else task
-
-
-def default_run_dir(args):
-    """runs/<task>_<hand>_<policy>_s<seed>, as bench.py table names its runs."""
-    return os.path.join("runs", f"{task_label(args.task)}_{args.hand}_{args.policy}_s{args.seed}")
 
 
 RESUME_OVERRIDES = ("resume", "steps", "minutes", "device", "threads", "physics_threads", "no_eval", "no_report",

@@ -919,6 +919,21 @@ def test_a_variant_keeps_its_tasks_demonstration_errors_and_error_seed_changes_t
     assert all(re.fullmatch(r"[\w.,=@+-]+\.npz", p) for names in paths.values() for p in names)
 
 
+def test_the_sweep_grades_each_scale_alone_and_together_then_other_captures():
+    """tasks.sweep: the issue's grid, each variant a valid one of its task and none the task itself."""
+    grid = [f"{s:g}" for s in (0.7, 0.8, 0.9, 1.1, 1.25, 1.4)]
+    assert tasks.sweep("cut_bread") == ([f"tool_scale={s}" for s in grid] + [f"object_scale={s}" for s in grid]
+                                        + [f"tool_scale={s},object_scale={s}" for s in grid]
+                                        + ["error_seed=1", "error_seed=2", "error_seed=3"])
+    assert tasks.sweep("spread_bread") == ["error_seed=1", "error_seed=2", "error_seed=3"]   # no geometry variants
+    for variant in tasks.sweep("scoop_bowl")[:-3]:
+        if variant in ("tool_scale=1.4", "object_scale=0.7"):   # made, but no room to sweep in the bowl
+            with pytest.raises(ValueError, match="leaves no room to sweep"):
+                tasks.get("scoop_bowl", variant)
+        else:
+            assert tasks.get("scoop_bowl", variant).name == f"scoop_bowl@{variant}"
+
+
 @pytest.mark.parametrize("name, variant, message", [
     ("cut_bread", "blade_scale=2", "unknown variant parameter 'blade_scale' of cut_bread; valid parameters: "
                                    "tool_scale, object_scale, error_seed"),
@@ -956,11 +971,17 @@ def test_variant_flags_exit_2_with_one_line(capfd, monkeypatch, tmp_path):
     evaltool.check_variant(args, task_known="task" in explicit)
     with pytest.raises(ppo.UsageError, match="unknown variant parameter 'tool_scale' of spread_bread"):
         evaltool.check_variant(args)                                                 # ... as when it is loaded
-    with pytest.raises(SystemExit) as exit_:
-        replay_tool.main(["scoop_bowl", "--variant", "object_scale=-2"])
-    err = capfd.readouterr().err
-    assert exit_.value.code == 2 and "object_scale must be a positive number" in err
-    assert len(err.strip().splitlines()) == 1
+    for argv, message in ((["scoop_bowl", "--variant", "object_scale=-2"], "object_scale must be a positive number"),
+                          (["cut_bread", "--variant", "tool_scale=0.8", "--variant", "tool_scale=0.9"],
+                           "one --variant per report (repeat it only with --floors)"),
+                          (["cut_bread", "--sweep"], "--sweep is a --floors option"),   # checked before any row:
+                          (["--floors", "--tasks", "cut_bread,scoop_bowl", "--variant", "error_seed=1", "--variant",
+                            "knife=2"], "unknown variant parameter 'knife' of cut_bread")):
+        with pytest.raises(SystemExit) as exit_:
+            replay_tool.main(argv)
+        err = capfd.readouterr()
+        assert exit_.value.code == 2 and message in err.err and err.out == ""
+        assert len(err.err.strip().splitlines()) == 1
     table = ["table", "--tasks", "cut_bread,scoop_bowl", "--out", str(tmp_path), "--dry-run"]
     for extra, message in ((["--variant", "tool_scale=0.8"], "--variant is evaluation only: give it with --zero-shot"),
                            (["--zero-shot", "--variant", "spoon=1"], "unknown variant parameter 'spoon' of cut_bread"),

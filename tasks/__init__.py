@@ -13,7 +13,8 @@ tool and object world poses at 60 Hz.
 
 The modules starting with `_` are not tasks. `_task.py` is the registry (`Task`, `FPS`, `names`,
 `get`, `smoothstep`) and the variants (`variant_parameters`, `parse_variant`: a task file's
-`variant(**scales)` and every task's ERROR_SEED); the others turn a task into a reference, in this order:
+`variant(**scales)` and every task's ERROR_SEED; `sweep`: the graded sweep of them); the others
+turn a task into a reference, in this order:
   _scene.py           the scene MJCF (table, both hands from hands/, tool, object), its qpos at a
                       reference frame (and perturbed, for evaluation starts), kinematic contact checks
   _grasp.py           closing a hand's fingers onto its part in simulation, backing off onto the surface
@@ -36,8 +37,8 @@ from hands.rotation import (euler_xyz, euler_xyz_to_quat, mat_to_quat, norm3, qu
                             quat_conj, quat_mul, quat_to_mat, rot6, rot_angle, rotate, rotvec, rotvec_to_mat,
                             rotvec_to_quat)
 
-from tasks._task import (ERROR_SEED, FPS, VARIANT_MARK, Task, geometry_name, get, names, parse_variant,  # noqa: F401
-                         smoothstep, variant_parameters)  # the registry: a leaf module
+from tasks._task import (ERROR_SEED, FPS, SWEEP_SCALES, VARIANT_MARK, Task, geometry_name, get, names,  # noqa: F401
+                         parse_variant, smoothstep, sweep, variant_parameters)  # the registry: a leaf module
 from tasks._scene import (HAND_HOME, PHYSICS_DT, SUBSTEPS, deepest_penetration, part_qpos_adr,  # noqa: F401
                           parts_near_table, perturbed_start, scene_qpos, scene_spec, tool_joint_adr)
 from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, demonstration_errors,  # noqa: F401

@@ -88,6 +88,17 @@ def variant_parameters(name):
     return {**{p.name: p.default for p in scales}, ERROR_SEED: 0}
 
 
+SWEEP_SCALES = (0.7, 0.8, 0.9, 1.1, 1.25, 1.4)  # the graded sweep's scales (1.0: the task itself)
+
+
+def sweep(name):
+    """The graded sweep of a task's variants: each scale parameter alone, then all of them together, at
+    SWEEP_SCALES; then ERROR_SEED 1, 2, 3 (the task's own geometry, other captures). Variant texts."""
+    scales = [p for p in variant_parameters(name) if p != ERROR_SEED]
+    together = [",".join(f"{p}={s:g}" for p in scales) for s in SWEEP_SCALES] if len(scales) > 1 else []
+    return [f"{p}={s:g}" for p in scales for s in SWEEP_SCALES] + together + [f"{ERROR_SEED}={k}" for k in (1, 2, 3)]
+
+
 def geometry_name(name):
     """A task's or variant's name without its ERROR_SEED: the name of the variant at the same geometry,
     whose clean reference it shares."""

@@ -5,6 +5,7 @@
     python -m tools.replay --checkpoint RUN/checkpoint.pt    # a policy beside the replay, same starts
     python -m tools.replay cut_apple --checkpoint RUN/checkpoint.pt   # ... on another task (zero-shot)
     python -m tools.replay --floors --hands shadow,allegro --tasks cut_bread   # is each hand x task a benchmark?
+    python -m tools.replay --floors --hands artimano --tasks cut_bread --sweep  # ... each variant of the sweep
 
 Builds a task's reference, replays it with zero actions from perturbed frame 0 and from random
 start frames in the batched env, and prints what a task author checks: penetration, contact
@@ -141,9 +142,9 @@ def floors(task, hand, episodes=16):
 
 
 def floors_markdown(hand_names, task_names, episodes=16):
-    """The floors table, Markdown lines yielded as each row is measured: per hand x task the clean and
-    demonstration replays' SR and mean episode length from perturbed frame 0, their failure causes,
-    and whether it is a benchmark."""
+    """The floors table, Markdown lines yielded as each row is measured: per hand x task (a variant's
+    name 'task@parameters' included) the clean and demonstration replays' SR and mean episode length
+    from perturbed frame 0, their failure causes, and whether it is a benchmark."""
     yield (f"| hand | task | clean SR (>= {FLOOR_CLEAN_SR}) | demonstration SR (<= {FLOOR_DEMONSTRATION_SR}) | "
            f"demonstration mean length s (>= {FLOOR_DEMONSTRATION_S}) | clean / demonstration failures | benchmark |")
     yield "|---|---|---|---|---|---|---|"
@@ -163,8 +164,9 @@ def main(argv=None):
     """The command line of `python -m tools.replay TASK`."""
     parser = argparse.ArgumentParser(description="Build a task's reference, replay it with zero actions, report.")
     parser.add_argument("task", nargs="?", default="", help=f"a task ({', '.join(tasks.names())}) or a reference .npz")
-    parser.add_argument("--variant", default="", help="the task at other geometry or with another capture's errors, "
-                        "e.g. tool_scale=0.8,object_scale=1.25,error_seed=1 (docs/tasks.md)")
+    parser.add_argument("--variant", action="append", default=[], help="the task at other geometry or with another "
+                        "capture's errors, e.g. tool_scale=0.8,object_scale=1.25,error_seed=1 (docs/tasks.md); "
+                        "with --floors repeat it for more rows")
     parser.add_argument("--hand", default="artimano", help=f"hand model ({', '.join(HANDS)})")
     parser.add_argument("--reference", default="demonstration", help=f"reference recipe ({', '.join(tasks.RECIPES)})")
     parser.add_argument("--episodes", type=int, default=32, help="replay episodes from each kind of start")
@@ -173,26 +175,37 @@ def main(argv=None):
     parser.add_argument("--floors", action="store_true", help="the floors table of --hands x --tasks (is each a benchmark?)")
     parser.add_argument("--hands", default="shadow,allegro,inspire", help="hands of --floors, comma-separated")
     parser.add_argument("--tasks", default="cut_bread,scoop_bowl", help="tasks of --floors, comma-separated")
+    parser.add_argument("--sweep", action="store_true", help="with --floors: also every variant of each task's "
+                        "graded sweep (tasks.sweep: scales 0.7 to 1.4, error seeds 1 to 3)")
     cli = parser.parse_args(argv)
     if not cli.task and not cli.checkpoint and not cli.floors:
         parser.error("give a TASK, --checkpoint RUN/checkpoint.pt or --floors")
     if cli.variant and cli.task.endswith(".npz"):
         parser.exit(2, f"error: --variant needs a task name, not a reference file ({cli.task})\n")
+    if len(cli.variant) > 1 and not cli.floors:
+        parser.exit(2, "error: one --variant per report (repeat it only with --floors)\n")
+    if cli.sweep and not cli.floors:
+        parser.exit(2, "error: --sweep is a --floors option\n")
+    variant = cli.variant[0] if cli.variant else ""
     try:
         if cli.floors:
             hand_names, task_names = cli.hands.split(","), cli.tasks.split(",")
             for value, valid, kind in [(h, HANDS, "hand") for h in hand_names] + [(t, tasks.names(), "task") for t in task_names]:
                 if value not in valid:
                     parser.error(f"unknown {kind} '{value}'; valid: {', '.join(valid)}")
-            for line in floors_markdown(hand_names, task_names, cli.episodes):
+            rows = [f"{t}{tasks.VARIANT_MARK}{v}" if v else t for t in task_names
+                    for v in ["", *cli.variant, *(tasks.sweep(t) if cli.sweep else [])]]
+            for name in rows:   # every variant checked (ValueError, one line) before the first row is measured
+                tasks.get(name)
+            for line in floors_markdown(hand_names, rows, cli.episodes):
                 print(line, flush=True)
             return
         if cli.checkpoint:
-            report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=cli.variant)
+            report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=variant)
             for key in report["policy"]:
                 print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'][key]}")
             return
-        task = tasks.get(cli.task, cli.variant) if cli.variant else cli.task
+        task = tasks.get(cli.task, variant) if variant else cli.task
         for key, value in replay_report(task, cli.hand, cli.reference, cli.episodes).items():
             print(f"{key:32s} {value}")
         if cli.save:
