@@ -62,12 +62,13 @@ import physgraph as pg
 import ppo
 import tasks
 from conftest import (A, BONES, CFG, INDEX1, INDEX2, INDEX3, N, OBJECT, PALM, PALM_LINK_TOKEN, STATE_TOKEN, T,
-                      THUMB1, THUMB2, THUMB3, TINY, TOKEN_NODE, TOOL, make_obs, randomise_bias, report_of,
+                      THUMB1, THUMB2, THUMB3, TINY, TOKEN_NODE, TOKEN_TYPE, TOOL, make_obs, randomise_bias, report_of,
                       small_graph, token_of)
 from tools import diagnostics, draw, stats
 from tools import evaluate as evaltool
 from tools import replay as replay_tool
 from tools import report as report_tool
+from tools import sweep as sweep_tool
 from tools import table as table_tool
 
 torch.set_num_threads(2)
@@ -2929,6 +2930,55 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
         assert (zero["source"], zero["task"]) == ("cut_bread", "cut_bread@tool_scale=0.8")
         assert f"| cut_bread -> cut_bread@tool_scale=0.8 | artimano | {policy} | 1 |" in md
         assert f"| cut_bread -> cut_apple | artimano | {policy} | 1 |" in md
+    # --zero-shot --sweep (a sweep of one variant here): the same evaluations as above, the floors beside them
+    monkeypatch.setattr(tasks, "sweep", lambda task: ["tool_scale=0.8"])
+    assert bench.main(argv[:cut] + ["--zero-shot", "--sweep"] + argv[cut:]) == 0
+    assert "sweep cut_bread_artimano_mlp_s0 -> cut_bread@tool_scale=0.8: SR" in capsys.readouterr().out
+    floors = json.loads((tmp_path / "table" / "sweep_floors_cut_bread_artimano.json").read_text())["variants"]
+    md = (tmp_path / "table" / "table.md").read_text()
+    for policy in ("nobias", "mlp"):
+        run_dir = tmp_path / "table" / f"cut_bread_artimano_{policy}_s0"
+        for variant, evaluation in (("task", "evaluation.json"), ("tool_scale=0.8", "zeroshot_cut_bread@tool_scale=0.8.json")):
+            got = json.loads((run_dir / f"sweep_{variant}.json").read_text())
+            own = json.loads((run_dir / evaluation).read_text())
+            assert got["success"] == table_tool.metric_of(own, "policy", "mean", "frame0", "success")
+            assert floors["" if variant == "task" else variant]["demonstration"] == pytest.approx(
+                table_tool.metric_of(own, "replay", "mean", "frame0", "success"))
+            assert 0.0 <= got["clip_share"] <= 1.0 and got["episodes"] == 2
+    assert "## Zero-shot sweep (`bench.py table --zero-shot --sweep`)" in md and "| cut_bread@tool_scale=0.8 | " in md
+    assert "| cut_bread | artimano | nobias | " in md                      # the robustness table
+    ET.parse(tmp_path / "table" / "sweep_cut_bread_artimano.svg")
+
+
+def test_sweep_axes_robustness_and_left_out_variants():
+    """tools/sweep.py: the axes through the task itself, the robustness number by hand, a variant that
+    cannot be made is left out with its reason (no rollout)."""
+    axes = sweep_tool.sweep_axes("cut_bread")
+    assert list(axes) == ["tool_scale", "object_scale", "tool_scale+object_scale", "error_seed"]
+    assert axes["tool_scale"][3] == (1.0, "") and [x for x, _ in axes["object_scale"]] == [0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.4]
+    assert axes["error_seed"] == [(0.0, ""), (1.0, "error_seed=1"), (2.0, "error_seed=2"), (3.0, "error_seed=3")]
+    # SR 0.5 at 0.8 and 1.25 (log 0.8 = -log 1.25), 1 at 1.0: trapezoids 1.5 x log 1.25 over 2 log 1.25
+    assert sweep_tool.robustness([(0.8, 0.5), (1.0, 1.0), (1.25, 0.5)]) == pytest.approx(0.75)
+    assert sweep_tool.robustness([(0.8, 0.4), (1.0, 0.4), (1.25, 0.4)]) == pytest.approx(1.0)
+    assert math.isnan(sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)]))   # nothing at home: no number
+    f = sweep_tool.floor_of("scoop_bowl", "object_scale=0.7", "artimano", "demonstration", 2)
+    assert f == {"left_out": "not built: scoop_bowl@object_scale=0.7: the spoon's bowl (6.0 cm long) leaves no room "
+                              "to sweep on the bowl's floor (7.9 cm across at the foot)"}
+
+
+def test_clip_share_counts_normalised_inputs_at_the_clip_but_not_padding_or_fixed_features():
+    torch.manual_seed(0)
+    mlp = pg.MLPPolicy(4, A, fixed=torch.tensor([False, False, False, True]))
+    mlp.flat_norm.mean.zero_()                                                     # var 1: the input is z
+    share = sweep_tool.ClipShare(mlp, small_graph())
+    share({"flat": torch.tensor([[9.0, 0.0, -5.0, 100.0], [1.0, 2.0, 3.0, 100.0]])}, np.array([True, True]))
+    share({"flat": torch.tensor([[9.0, 9.0, 9.0, 9.0]])}, np.array([False]))         # ended: not counted
+    assert (share.at_clip, share.seen) == (2, 6)                   # 9 and -5 of 3 normalised features x 2 envs
+    policy = pg.PhysGraphPolicy(small_graph(), A, CFG)
+    share = sweep_tool.ClipShare(policy, small_graph())
+    share({"tokens": torch.full((1, T, 6), 50.0)}, np.array([True]))    # beyond a token's dim: padding, not counted
+    dims = small_graph()["token_dim"]
+    assert share.at_clip == share.seen == sum(dims[t] for t in TOKEN_TYPE) and share.share() == 1.0
 
 
 # ---- tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement) ----

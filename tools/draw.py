@@ -61,7 +61,8 @@ def _legend_layout(labels, left, right):
 def svg_line_chart(title, x_label, y_label, series, width=480, height=320, x_range=(), y_range=()):
     """One line chart as an SVG document (text). `series`: a list of dicts with `label`, `x` and
     `y` (equal-length lists), optional `band_low` / `band_high` (a shaded band on the same x, e.g.
-    the min and max over seeds) and `color` (default: the palette by position). Non-finite
+    the min and max over seeds), `color` (default: the palette by position) and `dashed` (e.g. a
+    floor). Non-finite
     points are left out. `x_range` / `y_range`: values the axes show at least (e.g. (0, 1) for a
     rate; data outside them widen the axes). Each series is one <polyline>, its band one
     <polygon>; axes get round ticks, and the legend sits under the x label (the plot area
@@ -111,8 +112,9 @@ def svg_line_chart(title, x_label, y_label, series, width=480, height=320, x_ran
         if band:
             outline = points([(x, hi) for x, _, hi in band]) + " " + points([(x, lo) for x, lo, _ in reversed(band)])
             out.append(f'<polygon points="{outline}" fill="{color}" fill-opacity="{CHART_BAND_OPACITY}" stroke="none"/>')
-    for line, color in zip(lines, colors):
-        out.append(f'<polyline points="{points(line)}" fill="none" stroke="{color}" stroke-width="2"/>')
+    for s, line, color in zip(series, lines, colors):
+        dash = ' stroke-dasharray="6,4"' if s.get("dashed") else ""
+        out.append(f'<polyline points="{points(line)}" fill="none" stroke="{color}" stroke-width="2"{dash}/>')
         if len(line) == 1:  # a lone point draws no line
             out.append(f'<circle cx="{px_x(line[0][0]):.1f}" cy="{px_y(line[0][1]):.1f}" r="3" fill="{color}"/>')
     for s, color, (x, row) in zip(series, colors, legend):

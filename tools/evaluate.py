@@ -70,10 +70,11 @@ def load_for_eval(path, args, explicit=()):
 
 
 @torch.no_grad()
-def evaluate(policy, args, episodes, random_start, seed=EVAL_SEED, sample=False):
+def evaluate(policy, args, episodes, random_start, seed=EVAL_SEED, sample=False, observe=None):
     """Mean metrics over `episodes` episodes (the first of every env): success, E_t, E_r, E_j, E_ft
     and return (the sum of the env's rewards over the episode), with the policy's mean actions or,
-    with `sample`, actions drawn from it as in training."""
+    with `sample`, actions drawn from it as in training. observe(obs, running), if given, sees every
+    observation the policy acts on and which envs are still in their first episode."""
     env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=random_start,
                        start_perturbation=not random_start)  # frame 0: perturbed starts, so SR is a rate
     obs, device = env.reset(), torch.device(args.device)
@@ -82,6 +83,8 @@ def evaluate(policy, args, episodes, random_start, seed=EVAL_SEED, sample=False)
     metrics, episode_return = {k: np.zeros(episodes) for k in keys}, np.zeros(episodes)
     running = np.ones(episodes, dtype=bool)                                 # still in its first episode
     for _ in range(env.num_frames + 1):
+        if observe is not None:
+            observe(obs, running)
         mean, log_std, _ = policy(ppo.to_device(obs, device))
         if sample:
             mean = mean + log_std.exp() * torch.randn(mean.shape, generator=generator, device=device)

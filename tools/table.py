@@ -4,7 +4,8 @@ Every (task, hand, policy, seed) is one ppo.py training run (its own training an
 its own folder OUT/<task>_<hand>_<policy>_s<seed>, where it writes progress.csv, curve.csv,
 checkpoint.pt and evaluation.json. This module plans the runs (finished ones are skipped,
 interrupted ones continued), launches at most --jobs at once, evaluates the zero-shot variants
-(--zero-shot; with --variant V also each task's variant V, e.g. tool_scale=0.8), and aggregates
+(--zero-shot; with --variant V also each task's variant V, e.g. tool_scale=0.8; with --sweep the graded
+sweep of each task, tools/sweep.py), and aggregates
 the finished runs over seeds into OUT/table.md, OUT/table.csv and the learning curves
 OUT/curves_*.svg (per-task bootstrap intervals, IQM and probability of improvement from tools/stats.py).
 """
@@ -26,7 +27,7 @@ import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco 
 
 import ppo
 import tasks
-from tools import evaluate, stats
+from tools import evaluate, stats, sweep
 from tools.draw import CHART_PALETTE, svg_line_chart, svg_panels
 
 
@@ -119,6 +120,7 @@ class TableConfig:
     no_train: bool = False   # train nothing: the table of the runs already finished (a partial table)
     zero_shot: bool = False  # after training: every finished run evaluated on its task's zero-shot variants
     variants: tuple = ()     # with zero_shot, also on these variants of its task (tasks.get(task, variant))
+    sweep: bool = False      # with zero_shot, also on every variant of its task's graded sweep (tools/sweep.py)
 
     def runs(self):
         """Every run, seed by seed, so that one seed of every task and policy finishes first."""
@@ -166,6 +168,9 @@ def table_parser():
     parser.add_argument("--variant", action="append", default=[], help="with --zero-shot: also evaluate on this "
                         "variant of every task (e.g. tool_scale=0.8,object_scale=1.25; docs/tasks.md), into "
                         "zeroshot_<task>@<variant>.json; repeat the flag for a sweep")
+    parser.add_argument("--sweep", action="store_true", help="with --zero-shot: also the graded sweep of every task "
+                        "(tasks.sweep: scales 0.7 to 1.4, error seeds 1 to 3; SR from frame 0 beside each variant's "
+                        "floors) into sweep_*.json, sweep_<task>_<hand>.svg and table.md")
     return parser
 
 
@@ -209,7 +214,7 @@ def parse_table_args(argv):
         seeds=parse_seeds(a.seeds if a.seeds is not None else preset["seeds"]), steps=steps, jobs=a.jobs,
         out=os.path.abspath(a.out or preset["out"]), reference=a.reference, envs=a.envs,
         eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, no_train=a.no_train, zero_shot=a.zero_shot,
-        variants=tuple(a.variant), command=shlex.join(["python", "bench.py", "table"] + list(argv)))
+        variants=tuple(a.variant), sweep=a.sweep, command=shlex.join(["python", "bench.py", "table"] + list(argv)))
     check_variants(cfg)
     ppo.check_choice("reference", cfg.reference, tasks.RECIPES)
     ppo.check_choice("token layout", cfg.tokens, envlib.TOKEN_LAYOUTS)
@@ -226,6 +231,8 @@ def check_variants(cfg):
     itself (a UsageError naming the task and the parameter otherwise)."""
     if cfg.variants and not cfg.zero_shot:
         raise ppo.UsageError("--variant is evaluation only: give it with --zero-shot")
+    if cfg.sweep and not cfg.zero_shot:
+        raise ppo.UsageError("--sweep is evaluation only: give it with --zero-shot")
     for variant in cfg.variants:
         for task in cfg.tasks:
             try:
@@ -451,6 +458,8 @@ def run_table(cfg):
         return 130
     if cfg.zero_shot:
         evaluate_zero_shot(cfg)
+    if cfg.sweep:
+        sweep.evaluate_sweep(cfg, collect_results(cfg))
     paths = write_table(cfg)
     print(f"table: {done} of {len(plan)} runs finished; wrote {', '.join(paths)}", flush=True)
     for run in failed:
@@ -677,7 +686,8 @@ def table_markdown(cfg, rows, results):
              f"- The finished runs' own provenance (`evaluation.json`): {run_provenance(results)}.", ""]
     if missing:
         lines += [f"Not finished ({len(missing)} of {len(cfg.runs())} runs): {', '.join(missing)}.", ""]
-    lines += aggregate_markdown(cfg, results) + zero_shot_markdown(cfg, results)
+    lines += (aggregate_markdown(cfg, results) + zero_shot_markdown(cfg, results)
+              + (sweep.sweep_markdown(cfg, results) if cfg.sweep else []))
     for task in cfg.tasks:
         for hand in cfg.hands:
             group = [r for r in rows if (r["task"], r["hand"]) == (task, hand)]
@@ -845,7 +855,8 @@ def write_table(cfg):
     os.makedirs(cfg.out, exist_ok=True)
     ppo.write_atomic(os.path.join(cfg.out, "table.md"), table_markdown(cfg, rows, results) + "\n")
     write_csv(os.path.join(cfg.out, "table.csv"), rows)
-    return [os.path.join(cfg.out, "table.md"), os.path.join(cfg.out, "table.csv")] + write_curves(cfg, results)
+    return ([os.path.join(cfg.out, "table.md"), os.path.join(cfg.out, "table.csv")] + write_curves(cfg, results)
+            + (sweep.write_sweep_figures(cfg, results) if cfg.sweep else []))
 
 
 def main(argv):
