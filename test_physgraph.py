@@ -1545,7 +1545,8 @@ def test_every_task_builds_its_scene_and_graph_for_every_hand(hand):
 
 
 RETARGET_TIP_TOLERANCE = 0.04  # m: mean fingertip distance to ArtiMANO's over the reference
-BENCHMARK_CELLS = [("shadow", "cut_bread"), ("shadow", "scoop_bowl"), ("allegro", "cut_bread")]  # docs/hands.md: Table II's benchmarks
+BENCHMARK_CELLS = [("shadow", "cut_bread"), ("shadow", "scoop_bowl"), ("allegro", "cut_bread"),  # docs/hands.md:
+                   ("inspire", "cut_bread")]                                                 # Table II's benchmarks
 
 
 def test_retargeted_true_grasp_has_its_fingers_moved_out_of_the_parts():

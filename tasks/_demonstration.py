@@ -11,7 +11,9 @@ errors into physically feasible motion. This recipe adds those errors to the tru
 Data flow (`demonstration_reference`), from the clean recipe's intermediate results:
 1. the true grasp: the fingers closed onto the part until contact (tasks/_grasp.py), no pre-load
    (`contact_ctrl` of the clean reference; for a retargeted hand, with its fingers moved out of
-   the parts they run into, as in the clean reference's own targets);
+   the parts they run into, as in the clean reference's own targets); for a hand whose grasp at
+   contact alone does not hold the part even without errors, the task's `hand_preload_share` of
+   the clean pre-load (the squeeze a real grip holds the part with);
 2. smooth capture noise: white noise through a Gaussian low-pass filter (kernel sigma
    `smoothing` seconds), scaled so that each channel has exactly the documented std over the
    reference: on each wrist's position (world axes), on its rotation (a rotation vector in the palm
@@ -121,6 +123,9 @@ def demonstration_targets(model, task, hand, clean, errors=DEMONSTRATION_ERRORS)
     """Steps 1-4: a reference with the clean one's poses and PD targets carrying the errors."""
     ref = {k: clean[k] for k in ("tool_pose", "object_pose", "tool_joint", "tool_name", "object_name")}
     ctrl = np.array(clean["contact_ctrl"], float)
+    share = task.hand_preload_share.get(hand, 0.0)
+    if share:   # finger targets a share of the way from contact to the pre-loaded grip (wrists: the same in both)
+        ctrl += share * (np.asarray(clean["ctrl"], float) - ctrl)
     links = hands.hand_link_names(model)
     for side, (d_pos, d_rot, d_finger) in demonstration_errors(model, task, hand, len(ctrl), errors).items():
         hj, palm = hands.hand_joints(model, side), links.index(f"{side}_palm")
@@ -128,7 +133,7 @@ def demonstration_targets(model, task, hand, clean, errors=DEMONSTRATION_ERRORS)
         ctrl[:, hj.ctrl[hj.wrist]] = wrist_ctrl(side, pos + d_pos, mat @ rotvec_to_mat(d_rot))
         fingers = ctrl[:, hj.ctrl[hj.finger]] + d_finger
         ctrl[:, hj.ctrl[hj.finger]] = np.clip(fingers, hj.lower[hj.finger], hj.upper[hj.finger])
-    ref.update(ctrl=ctrl, preload=np.zeros(2), clean_tip_dist=clean["tip_dist"])
+    ref.update(ctrl=ctrl, preload=share * np.asarray(clean["preload"], float), clean_tip_dist=clean["tip_dist"])
     return ref
 
 

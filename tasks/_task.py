@@ -46,6 +46,8 @@ class Task:
     grasp_at: Tuple[float, ...] = ()  # first tool joint's angles at which the right grasp is closed (interpolated)
     capture_error_scale: float = 1.0  # the demonstration recipe's error magnitudes x this (per task, chosen by measurement)
     hand_error_scale: Dict[str, float] = field(default_factory=dict)  # per hand, a further factor on them (by measurement)
+    hand_preload_share: Dict[str, float] = field(default_factory=dict)  # per hand, share of the clean pre-load the
+    # demonstration's true grasp keeps, for a hand whose grasp at contact alone does not hold the part (by measurement)
     capture: str = ""  # the name that seeds the demonstration's errors ('': name); a variant keeps its task's
 
 

@@ -141,6 +141,9 @@ def variant(tool_scale=1.0, object_scale=1.0):
         # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s. Shadow's MLP
         # learns nothing from frame 0 at 1 and 0.77 at 0.75; at 0.5 its replay succeeds (docs/hands.md).
         hand_error_scale={"allegro": 1.25, "shadow": 0.75},
+        # Inspire's grasp at contact alone lets the knife turn out within 0.48 s even without errors; with
+        # 0.75 of the clean pre-load it holds (1.00 of 16), and with the errors fails after 0.44 s (docs/hands.md).
+        hand_preload_share={"inspire": 0.75},
     )
 
 
