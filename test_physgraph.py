@@ -3291,6 +3291,35 @@ def test_bias_diagnostics_remove_contact_where_the_layout_puts_it():
                 for c in cols:
                     want[t, c] = True
         assert torch.equal(mask, want) and mask.any()
+        assert (diagnostics.token_part_shapes(e) is None) == (tokens != "shape")
+
+
+def test_bias_diagnostics_swap_the_tool_and_object_shape_codes_and_nothing_else():
+    """bench.py bias's "part shapes swapped" (shape layout): the tool token's mass and BPS code become the
+    object's and back; a policy that reads them changes its action, one whose weights on them are 0 does not."""
+    e = envlib.Env("spread_bread", num_envs=2, tokens="shape")
+    tool, part, features = diagnostics.token_part_shapes(e)
+    names = e.graph["token_type_names"]
+    assert (names[e.graph["token_type"][tool]], names[e.graph["token_type"][part]]) == ("tool", "object")
+    obs = e.reset()
+    seen = []
+
+    class Spy(torch.nn.Module):   # the tokens each forward sees; the mean action: the tool's first shape feature
+        bias = None
+
+        def forward(self, o):
+            seen.append(o["tokens"])
+            return o["tokens"][:, tool, features][:, :1], None, None
+    out = diagnostics.action_sensitivity(Spy(), obs, part_shapes=(tool, part, features))
+    swapped = seen[-1]
+    assert torch.equal(swapped[:, tool, features], obs["tokens"][:, part, features])
+    assert torch.equal(swapped[:, part, features], obs["tokens"][:, tool, features])
+    rest = torch.ones_like(swapped, dtype=torch.bool)
+    rest[:, [tool, part], features] = False
+    assert torch.equal(swapped[rest], obs["tokens"][rest])
+    base = obs["tokens"][:, tool, features][:, 0]
+    want = (obs["tokens"][:, part, features][:, 0] - base).abs().mean() / base.abs().mean()
+    assert out["sensitivity_part_shapes_swapped"] == pytest.approx(want.item()) and want > 0
 
 
 @pytest.mark.slow

@@ -91,13 +91,22 @@ def token_contact_features(env):
     return mask
 
 
+def token_part_shapes(env):
+    """(tool token, object token, the shape features' slice) of env's tokens (`shape` layout), else None."""
+    if env.tokens != "shape":
+        return None
+    rows = [list(env.graph["token_type"]).index(env.graph["token_type_names"].index(n)) for n in ("tool", "object")]
+    return rows[0], rows[1], env.part_slices["shape"]
+
+
 @torch.no_grad()
-def action_sensitivity(policy, obs, seed=0, token_contact=None):
+def action_sensitivity(policy, obs, seed=0, token_contact=None, part_shapes=None):
     """Mean |change of the mean action| when the bias inputs change, relative to the mean |action|:
     every contact removed, every pair set in contact, every node moved 1 cm; and, for scale, the
     tokens swapped with another sample's (contacts and positions kept). With `token_contact` (the
     (T, F) mask of token_contact_features) also the contacts removed from the tokens instead: the
-    same information on the other path into the policy."""
+    same information on the other path into the policy. With `part_shapes` (token_part_shapes) also
+    the tool's and the object's shape features (mass and BPS code) swapped: does the policy read them?"""
     base = policy(obs)[0]                                                  # (B, A)
     scale = base.abs().mean().item()
     generator = torch.Generator().manual_seed(seed)
@@ -112,8 +121,15 @@ def action_sensitivity(policy, obs, seed=0, token_contact=None):
     }
     if token_contact is not None:
         changed["token_contacts_removed"] = {**obs, "tokens": obs["tokens"].masked_fill(token_contact, 0.0)}
+    if part_shapes is not None:
+        tool, part, features = part_shapes
+        swapped = obs["tokens"].clone()                                    # (B, T, F)
+        swapped[:, tool, features] = obs["tokens"][:, part, features]
+        swapped[:, part, features] = obs["tokens"][:, tool, features]
+        changed["part_shapes_swapped"] = {**obs, "tokens": swapped}
     if getattr(policy, "bias", None) is None:   # no-bias ablation: contacts and positions are not inputs
-        changed = {k: v for k, v in changed.items() if k in ("tokens_swapped", "token_contacts_removed")}
+        changed = {k: v for k, v in changed.items() if k in ("tokens_swapped", "token_contacts_removed",
+                                                                 "part_shapes_swapped")}
     out = {"mean_abs_action": scale}
     for name, o in changed.items():
         out[f"sensitivity_{name}"] = (policy(o)[0] - base).abs().mean().item() / scale
@@ -144,7 +160,8 @@ def measure_biases(trained, args, env, envs=16, steps=96):
     obs = collect_observations(trained, args, envs, steps)
     out = {"samples": len(obs["tokens"])}
     for label, policy in (("init", fresh), ("trained", trained)):
-        out[label] = {**action_sensitivity(policy, obs, token_contact=token_contact_features(env)),
+        out[label] = {**action_sensitivity(policy, obs, token_contact=token_contact_features(env),
+                                           part_shapes=token_part_shapes(env)),
                       **attention_statistics(policy, obs)}
         if policy.bias is not None:
             out[label].update(bias_parameters(policy))
