@@ -72,7 +72,10 @@ def variant_floors(cfg, task, hand):
     """floor_of every variant of the sweep of task on hand, {variant: floors}, kept in
     OUT/sweep_floors_<task>_<hand>.json (measured once, resumable; remeasured for other episodes)."""
     path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
-    saved = json.load(open(path)) if os.path.isfile(path) else {}
+    saved = {}
+    if os.path.isfile(path):
+        with open(path) as f:
+            saved = json.load(f)
     same = (saved.get("episodes"), saved.get("reference")) == (cfg.eval_episodes, cfg.reference)
     floors = saved.get("variants", {}) if same else {}
     for variant in [BASE] + tasks.sweep(task):
@@ -125,17 +128,20 @@ def evaluate_sweep(cfg, results):
             checkpoint = os.path.join(cfg.run_dir(run), "checkpoint.pt")
             for variant in [v for v in [BASE] + tasks.sweep(task) if not floors[v]["left_out"]]:
                 path = os.path.join(cfg.run_dir(run), f"sweep_{variant or 'task'}.json")
-                if os.path.isfile(path) and json.load(open(path)).get("episodes") == cfg.eval_episodes:
-                    continue
+                if os.path.isfile(path):
+                    with open(path) as f:
+                        if json.load(f).get("episodes") == cfg.eval_episodes:
+                            continue
                 want = dataclasses.replace(ppo.Args(), task=task, variant=variant, eval=checkpoint,
                                            eval_episodes=cfg.eval_episodes)
                 with contextlib.redirect_stdout(io.StringIO()):   # its "variant: ..." line, once per variant
                     policy, saved, env = evaluate.load_for_eval(checkpoint, want, {"task"})
                 clip = ClipShare(policy, env.graph)
                 m = evaluate.evaluate(policy, saved, cfg.eval_episodes, random_start=False, observe=clip)
-                ppo.write_atomic(path, json.dumps({"task": task, "variant": variant, "hand": hand, "policy": run.policy,
-                                                   "seed": run.seed, "episodes": cfg.eval_episodes, "success": m["success"],
-                                                   "E_t": m["E_t"], "clip_share": clip.share()}, indent=1))
+                record = {"task": task, "variant": variant, "hand": hand, "policy": run.policy, "seed": run.seed,
+                          "episodes": cfg.eval_episodes, "success": m["success"], "E_t": m["E_t"],
+                          "clip_share": clip.share()}
+                ppo.write_atomic(path, json.dumps(record, indent=1))
                 print(f"sweep {run.name} -> {sweep_name(task, variant)}: SR {m['success']:.2f}, inputs at the clip "
                       f"{clip.share() * 100:.2f} %", flush=True)
 
@@ -152,6 +158,18 @@ def read_sweep(cfg, results, task, hand):
                 with open(path) as f:
                     found.setdefault(run.policy, {}).setdefault(variant, {})[run.seed] = json.load(f)
     return found
+
+
+def swept(cfg, results):
+    """(task, hand, read_sweep's {policy: {variant: {seed: file}}}, the variant floors) of every task and
+    hand of the table with sweep files and floors."""
+    for task in cfg.tasks:
+        for hand in cfg.hands:
+            path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
+            found = read_sweep(cfg, results, task, hand)
+            if found and os.path.isfile(path):
+                with open(path) as f:
+                    yield task, hand, found, json.load(f)["variants"]
 
 
 def robustness(points):
@@ -180,33 +198,27 @@ def sweep_markdown(cfg, results):
     policy (mean over seeds [95 % bootstrap interval], the inputs at the clip), beside the variant's
     floors; then each policy's robustness and P(policy > mlp) on it."""
     lines, robust = [], {}
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
-            found = read_sweep(cfg, results, task, hand)
-            if not (found and os.path.isfile(path)):
+    for task, hand, found, floors in swept(cfg, results):
+        policies = [p for p in cfg.policies if p in found]
+        lines += [f"### {task}, {hand}", "", "| variant | replay SR (%) | clean replay SR (%) | "
+                  + " | ".join(f"{p}: SR (%) [95 %] (at the clip, %)" for p in policies) + " |",
+                  "|---|---|---|" + "---|" * len(policies)]
+        for variant in [BASE] + tasks.sweep(task):
+            f = floors.get(variant, {"left_out": "not measured"})
+            if f["left_out"]:
+                lines.append(f"| {sweep_name(task, variant)} | left out: {f['left_out']} |" + " |" * (len(policies) + 1))
                 continue
-            floors = json.load(open(path))["variants"]
-            policies = [p for p in cfg.policies if p in found]
-            lines += [f"### {task}, {hand}", "", "| variant | replay SR (%) | clean replay SR (%) | "
-                      + " | ".join(f"{p}: SR (%) [95 %] (at the clip, %)" for p in policies) + " |",
-                      "|---|---|---|" + "---|" * len(policies)]
-            for variant in [BASE] + tasks.sweep(task):
-                f = floors.get(variant, {"left_out": "not measured"})
-                if f["left_out"]:
-                    lines.append(f"| {sweep_name(task, variant)} | left out: {f['left_out']} |" + " |" * (len(policies) + 1))
-                    continue
-                cells = []
-                for p in policies:
-                    runs = list(found[p].get(variant, {}).values())
-                    sr = [r["success"] for r in runs]
-                    clip = np.mean([r["clip_share"] for r in runs]) * 100 if runs else math.nan
-                    cells.append(f"{stats.format_interval(*stats.mean_interval(sr))} ({clip:.1f})" if sr else "-")
-                lines.append(f"| {sweep_name(task, variant)} | {f[cfg.reference] * 100:.0f} | {f['clean'] * 100:.0f} | "
-                             + " | ".join(cells) + " |")
-            lines.append("")
+            cells = []
             for p in policies:
-                robust[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors)
+                runs = list(found[p].get(variant, {}).values())
+                sr = [r["success"] for r in runs]
+                clip = np.mean([r["clip_share"] for r in runs]) * 100 if runs else math.nan
+                cells.append(f"{stats.format_interval(*stats.mean_interval(sr))} ({clip:.1f})" if sr else "-")
+            lines.append(f"| {sweep_name(task, variant)} | {f[cfg.reference] * 100:.0f} | {f['clean'] * 100:.0f} | "
+                         + " | ".join(cells) + " |")
+        lines.append("")
+        for p in policies:
+            robust[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors)
     if not lines:
         return []
     head = ["## Zero-shot sweep (`bench.py table --zero-shot --sweep`)", "",
@@ -237,32 +249,26 @@ def write_sweep_figures(cfg, results):
     """sweep_<task>_<hand>.svg: one panel per scale axis, SR against scale per policy (the mean over seeds,
     the bootstrap interval as a band) and the replay floor dashed. Returns the paths written."""
     paths = []
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            floors_path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
-            found = read_sweep(cfg, results, task, hand)
-            if not (found and os.path.isfile(floors_path)):
+    for task, hand, found, floors in swept(cfg, results):
+        charts = []
+        for axis, points in sweep_axes(task).items():
+            points = [(x, v) for x, v in points if not floors.get(v, {"left_out": "-"})["left_out"]]
+            if axis == tasks.ERROR_SEED or not points:
                 continue
-            floors = json.load(open(floors_path))["variants"]
-            charts = []
-            for axis, points in sweep_axes(task).items():
-                points = [(x, v) for x, v in points if not floors.get(v, {"left_out": "-"})["left_out"]]
-                if axis == tasks.ERROR_SEED or not points:
-                    continue
-                series = []
-                for i, p in enumerate(q for q in cfg.policies if q in found):
-                    rows = [(x, stats.mean_interval([r["success"] for r in found[p][v].values()])) for x, v in points
-                            if found[p].get(v)]
-                    series.append({"label": f"{p} ({len(found[p].get(BASE, []))} seeds)",
-                                   "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
-                                   "x": [x for x, _ in rows], "y": [s[0] for _, s in rows],
-                                   "band_low": [s[1] for _, s in rows], "band_high": [s[2] for _, s in rows]})
-                series.append({"label": "replay floor", "color": FLOOR_COLOR, "dashed": True,
-                               "x": [x for x, _ in points], "y": [floors[v][cfg.reference] for _, v in points]})
-                charts.append(svg_line_chart(f"{task} ({hand}): {axis}", "scale", "SR from perturbed frame 0",
-                                             series, *SWEEP_CHART, y_range=(0.0, 1.0)))
-            if charts:
-                path = os.path.join(cfg.out, f"sweep_{task}_{hand}.svg")
-                ppo.write_atomic(path, svg_panels(charts, *SWEEP_CHART))
-                paths.append(path)
+            series = []
+            for p in (q for q in cfg.policies if q in found):
+                rows = [(x, stats.mean_interval([r["success"] for r in found[p][v].values()])) for x, v in points
+                        if found[p].get(v)]
+                series.append({"label": f"{p} ({len(found[p].get(BASE, []))} seeds)",
+                               "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
+                               "x": [x for x, _ in rows], "y": [s[0] for _, s in rows],
+                               "band_low": [s[1] for _, s in rows], "band_high": [s[2] for _, s in rows]})
+            series.append({"label": "replay floor", "color": FLOOR_COLOR, "dashed": True,
+                           "x": [x for x, _ in points], "y": [floors[v][cfg.reference] for _, v in points]})
+            charts.append(svg_line_chart(f"{task} ({hand}): {axis}", "scale", "SR from perturbed frame 0",
+                                         series, *SWEEP_CHART, y_range=(0.0, 1.0)))
+        if charts:
+            path = os.path.join(cfg.out, f"sweep_{task}_{hand}.svg")
+            ppo.write_atomic(path, svg_panels(charts, *SWEEP_CHART))
+            paths.append(path)
     return paths
