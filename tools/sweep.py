@@ -189,6 +189,7 @@ def seed_robustness(per_variant, axes, floors):
         values = [robustness([(x, per_variant[v][seed]["success"]) for x, v in points
                               if not floors[v]["left_out"] and seed in per_variant.get(v, {})])
                   for axis, points in axes.items() if axis != tasks.ERROR_SEED]
+        values = [v for v in values if math.isfinite(v)]   # an axis with no variant in besides the task: none
         out[seed] = float(np.mean(values)) if values else math.nan
     return out
 
