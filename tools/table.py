@@ -5,8 +5,8 @@ its own folder OUT/<task>_<hand>_<policy>_s<seed>, where it writes progress.csv,
 checkpoint.pt and evaluation.json. This module plans the runs (finished ones are skipped,
 interrupted ones continued), launches at most --jobs at once, evaluates the zero-shot variants
 (--zero-shot; with --variant V also each task's variant V, e.g. tool_scale=0.8; with --sweep the graded
-sweep of each task, tools/sweep.py), and aggregates
-the finished runs over seeds into OUT/table.md, OUT/table.csv and the learning curves
+sweep of each task, tools/sweep.py), and aggregates the finished runs over seeds into OUT/table.md,
+OUT/table.csv and the learning curves
 OUT/curves_*.svg (per-task bootstrap intervals, IQM and probability of improvement from tools/stats.py).
 """
 import csv
