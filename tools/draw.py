@@ -62,9 +62,9 @@ def svg_line_chart(title, x_label, y_label, series, width=480, height=320, x_ran
     """One line chart as an SVG document (text). `series`: a list of dicts with `label`, `x` and
     `y` (equal-length lists), optional `band_low` / `band_high` (a shaded band on the same x, e.g.
     the min and max over seeds), `color` (default: the palette by position) and `dashed` (e.g. a
-    floor). Non-finite points are left out. `x_range` / `y_range`: values the axes show at least (e.g. (0, 1) for a
-    rate; data outside them widen the axes). Each series is one <polyline>, its band one
-    <polygon>; axes get round ticks, and the legend sits under the x label (the plot area
+    floor). Non-finite points are left out. `x_range` / `y_range`: values the axes show at least
+    (e.g. (0, 1) for a rate; data outside them widen the axes). Each series is one <polyline>, its
+    band one <polygon>; axes get round ticks, and the legend sits under the x label (the plot area
     shrinks to make room)."""
     colors = [s.get("color") or CHART_PALETTE[i % len(CHART_PALETTE)] for i, s in enumerate(series)]
     lines = [_finite_rows(s["x"], s["y"]) for s in series]
