@@ -660,6 +660,25 @@ def test_demonstration_recipe_is_deterministic_and_keeps_the_task_motion():
     assert not np.allclose(ours, other)  # seeded by the task's name
 
 
+def test_a_hands_preload_share_moves_the_true_grasp_that_far_towards_the_clean_grip():
+    """hand_preload_share: without errors, the demonstration's finger targets sit that share of the way
+    from the grasp at contact to the pre-loaded grip (wrists as clean), for that hand only; other hands
+    keep the grasp at contact."""
+    task = dataclasses.replace(tasks.get("cut_bread"), hand_preload_share={"artimano": 0.5, "shadow": 1.0})
+    clean = tasks.load_reference(task, "artimano", "clean")
+    model = tasks.scene_spec(task, "artimano").compile()
+    no_errors = tasks.DEMONSTRATION_ERRORS.scaled(0.0)
+    half = tasks._demonstration.demonstration_targets(model, task, "artimano", clean, no_errors)
+    none = tasks._demonstration.demonstration_targets(model, tasks.get("cut_bread"), "artimano", clean, no_errors)
+    for hj in (hands.hand_joints(model, side) for side in hands.SIDES):
+        fingers = hj.ctrl[hj.finger]
+        grip, contact = clean["ctrl"][:, fingers], clean["contact_ctrl"][:, fingers]
+        np.testing.assert_allclose(half["ctrl"][:, fingers], contact + 0.5 * (grip - contact), atol=1e-12)
+        np.testing.assert_array_equal(none["ctrl"][:, fingers], contact)
+        np.testing.assert_allclose(half["ctrl"][:, hj.ctrl[hj.wrist]], clean["ctrl"][:, hj.ctrl[hj.wrist]], atol=1e-9)
+    assert (none["preload"] == 0).all() and np.allclose(half["preload"], 0.5 * clean["preload"])
+
+
 def test_demonstration_errors_have_the_documented_magnitudes():
     """Wrist noise of exactly the documented std per axis (position, rotation vector), smooth
     (frame-to-frame steps a small part of it), finger targets off the true grasp by noise and
