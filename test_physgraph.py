@@ -62,7 +62,7 @@ import physgraph as pg
 import ppo
 import tasks
 from conftest import (A, BONES, CFG, INDEX1, INDEX2, INDEX3, N, OBJECT, PALM, PALM_LINK_TOKEN, STATE_TOKEN, T,
-                      THUMB1, THUMB2, THUMB3, TINY, TOKEN_NODE, TOKEN_TYPE, TOOL, make_obs, randomise_bias, report_of,
+                      THUMB1, THUMB2, THUMB3, TINY, TOKEN_NODE, TOOL, make_obs, randomise_bias, report_of,
                       small_graph, token_of)
 from tools import diagnostics, draw, stats
 from tools import evaluate as evaltool
@@ -2990,15 +2990,16 @@ def test_clip_share_counts_normalised_inputs_at_the_clip_but_not_padding_or_fixe
     torch.manual_seed(0)
     mlp = pg.MLPPolicy(4, A, fixed=torch.tensor([False, False, False, True]))
     mlp.flat_norm.mean.zero_()                                                     # var 1: the input is z
-    share = sweep_tool.ClipShare(mlp, small_graph())
+    share = sweep_tool.ClipShare(mlp, None)                        # the flat vector holds real features only
     share({"flat": torch.tensor([[9.0, 0.0, -5.0, 100.0], [1.0, 2.0, 3.0, 100.0]])}, np.array([True, True]))
     share({"flat": torch.tensor([[9.0, 9.0, 9.0, 9.0]])}, np.array([False]))         # ended: not counted
     assert (share.at_clip, share.seen) == (2, 6)                   # 9 and -5 of 3 normalised features x 2 envs
-    policy = pg.PhysGraphPolicy(small_graph(), A, CFG)
-    share = sweep_tool.ClipShare(policy, small_graph())
-    share({"tokens": torch.full((1, T, 6), 50.0)}, np.array([True]))    # beyond a token's dim: padding, not counted
-    dims = small_graph()["token_dim"]
-    assert share.at_clip == share.seen == sum(dims[t] for t in TOKEN_TYPE) and share.share() == 1.0
+    e = envlib.Env("spread_bread", num_envs=1, tokens="shape")     # tokens padded per type; shape codes fixed
+    share = sweep_tool.ClipShare(ppo.make_policy("physgraph", e), e)
+    T_env, F_env = len(e.graph["token_type"]), max(e.graph["token_dim"])
+    share({"tokens": torch.full((1, T_env, F_env), 50.0)}, np.array([True]))   # beyond a token's dim: padding
+    normalised = int((~torch.as_tensor(e.flat_fixed)).sum())       # the env's real features, but the fixed ones
+    assert share.at_clip == share.seen == normalised < len(e.flat_index) < T_env * F_env and share.share() == 1.0
 
 
 # ---- tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement) ----

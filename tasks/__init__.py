@@ -38,7 +38,7 @@ from hands.rotation import (euler_xyz, euler_xyz_to_quat, mat_to_quat, norm3, qu
                             rotvec_to_quat)
 
 from tasks._task import (ERROR_SEED, FPS, SWEEP_SCALES, VARIANT_MARK, Task, geometry_name, get, names,  # noqa: F401
-                         parse_variant, smoothstep, sweep, variant_parameters)  # the registry: a leaf module
+                         parse_variant, smoothstep, sweep, variant_name, variant_parameters)  # the registry
 from tasks._scene import (HAND_HOME, PHYSICS_DT, SUBSTEPS, deepest_penetration, part_qpos_adr,  # noqa: F401
                           parts_near_table, perturbed_start, scene_qpos, scene_spec, tool_joint_adr)
 from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, demonstration_errors,  # noqa: F401

@@ -101,12 +101,17 @@ def sweep(name):
     return [f"{p}={s:g}" for p in scales for s in SWEEP_SCALES] + together + [f"{ERROR_SEED}={k}" for k in (1, 2, 3)]
 
 
+def variant_name(name, variant):
+    """The name of task `name`'s variant given as text, 'task@parameter=value,...' (''/None: `name`)."""
+    return f"{name}{VARIANT_MARK}{variant}" if variant else name
+
+
 def geometry_name(name):
     """A task's or variant's name without its ERROR_SEED: the name of the variant at the same geometry,
     whose clean reference it shares."""
     task, _, label = name.partition(VARIANT_MARK)
     kept = [p for p in label.split(",") if p and not p.startswith(f"{ERROR_SEED}=")]
-    return f"{task}{VARIANT_MARK}{','.join(kept)}" if kept else task
+    return variant_name(task, ",".join(kept))
 
 
 def _variant_value(task, parameter, value):
@@ -161,7 +166,7 @@ def _make_variant(name, variant):
     if not changed:
         return module.TASK
     label = ",".join(f"{k}={values[k]!r}" for k in changed)  # repr: the shortest text that reads back the same
-    full_name, seed = f"{name}{VARIANT_MARK}{label}", values.pop(ERROR_SEED)
+    full_name, seed = variant_name(name, label), values.pop(ERROR_SEED)
     try:
         task = module.variant(**values) if values else module.TASK
     except ValueError as exc:  # a geometry the task cannot be made at

@@ -193,7 +193,7 @@ def main(argv=None):
             for value, valid, kind in [(h, HANDS, "hand") for h in hand_names] + [(t, tasks.names(), "task") for t in task_names]:
                 if value not in valid:
                     parser.error(f"unknown {kind} '{value}'; valid: {', '.join(valid)}")
-            rows = [f"{t}{tasks.VARIANT_MARK}{v}" if v else t for t in task_names
+            rows = [tasks.variant_name(t, v) for t in task_names
                     for v in ["", *cli.variant, *(tasks.sweep(t) if cli.sweep else [])]]
             for name in rows:   # every variant checked (ValueError, one line) before the first row is measured
                 tasks.get(name)

@@ -36,11 +36,6 @@ FLOOR_COLOR = "#777777"      # the dashed replay floor in the figures
 SWEEP_CHART = (360, 300)     # px of one panel (one scale axis)
 
 
-def sweep_name(task, variant):
-    """The task's name, or its variant's ('cut_bread@tool_scale=0.8')."""
-    return f"{task}{tasks.VARIANT_MARK}{variant}" if variant else task
-
-
 def sweep_axes(task):
     """The sweep of `task` by axis, each through the task itself: {axis: [(x, variant)]} sorted by x.
     Axes: each scale parameter, all of them together ('tool_scale+object_scale'), ERROR_SEED (x the seed)."""
@@ -56,11 +51,12 @@ def sweep_axes(task):
 def floor_of(task, variant, hand, reference, episodes):
     """One variant's floors, the zero-action replay's SR from perturbed frame 0 of the clean reference
     and of `reference`, and why it is left out ('' when it is in): {"clean", reference, "left_out"}."""
-    out = {}
+    out, zero = {}, None
     try:
         for recipe in dict.fromkeys(("clean", reference)):
             args = ppo.Args(task=task, variant=variant, hand=hand, reference=recipe)
-            zero = evaluate.ReplayPolicy(torch.zeros(ppo.open_env(args, num_envs=1).num_actions))
+            if zero is None:   # zero residual actions: as many as the hand has (one small env tells)
+                zero = evaluate.ReplayPolicy(torch.zeros(ppo.open_env(args, num_envs=1).num_actions))
             out[recipe] = evaluate.evaluate(zero, args, episodes, random_start=False)["success"]
     except (ValueError, ppo.UsageError) as exc:   # no room to sweep; a reference that fails its checks
         return {"left_out": f"not built: {exc}"}
@@ -85,7 +81,7 @@ def variant_floors(cfg, task, hand):
             ppo.write_atomic(path, json.dumps({"task": task, "hand": hand, "reference": cfg.reference,
                                                "episodes": cfg.eval_episodes, "variants": floors}, indent=1))
             f = floors[variant]
-            print(f"sweep floors {sweep_name(task, variant)} ({hand}): "
+            print(f"sweep floors {tasks.variant_name(task, variant)} ({hand}): "
                   + (f"left out, {f['left_out']}" if f["left_out"] else
                      f"clean {f['clean']:.2f}, {cfg.reference} {f[cfg.reference]:.2f}")
                   + f" ({time.time() - t0:.0f} s)", flush=True)
@@ -98,14 +94,15 @@ class ClipShare:
     token's padding) of the envs still in their first episode. A feature nearly constant in training
     (a grasp offset, a part's size) saturates there on a new part: a failure of the input, not the physics."""
 
-    def __init__(self, policy, graph):
+    def __init__(self, policy, env):
         if hasattr(policy, "token_norm"):
             self.norm, self.key = policy.token_norm, "tokens"
-            dims = torch.as_tensor(np.asarray(graph["token_dim"])[graph["token_type"]])   # (T,) features per token
-            real = torch.arange(self.norm.mean.shape[-1]) < dims[:, None]               # (T, F)
+            real = torch.zeros(self.norm.fixed.numel(), dtype=torch.bool)
+            real[torch.as_tensor(env.flat_index)] = True                                # the env's real features
+            real = real.view_as(self.norm.fixed)                                         # (T, F)
         else:
             self.norm, self.key = policy.flat_norm, "flat"
-            real = torch.ones_like(self.norm.fixed)                                      # (D,)
+            real = torch.ones_like(self.norm.fixed)                                      # (D,): flat holds only those
         self.scaled = real & ~self.norm.fixed
         self.at_clip, self.seen = 0, 0
 
@@ -136,13 +133,13 @@ def evaluate_sweep(cfg, results):
                                            eval_episodes=cfg.eval_episodes)
                 with contextlib.redirect_stdout(io.StringIO()):   # its "variant: ..." line, once per variant
                     policy, saved, env = evaluate.load_for_eval(checkpoint, want, {"task"})
-                clip = ClipShare(policy, env.graph)
+                clip = ClipShare(policy, env)
                 m = evaluate.evaluate(policy, saved, cfg.eval_episodes, random_start=False, observe=clip)
                 record = {"task": task, "variant": variant, "hand": hand, "policy": run.policy, "seed": run.seed,
                           "episodes": cfg.eval_episodes, "success": m["success"], "E_t": m["E_t"],
                           "clip_share": clip.share()}
                 ppo.write_atomic(path, json.dumps(record, indent=1))
-                print(f"sweep {run.name} -> {sweep_name(task, variant)}: SR {m['success']:.2f}, inputs at the clip "
+                print(f"sweep {run.name} -> {tasks.variant_name(task, variant)}: SR {m['success']:.2f}, inputs at the clip "
                       f"{clip.share() * 100:.2f} %", flush=True)
 
 
@@ -207,7 +204,7 @@ def sweep_markdown(cfg, results):
         for variant in [BASE] + tasks.sweep(task):
             f = floors.get(variant, {"left_out": "not measured"})
             if f["left_out"]:
-                lines.append(f"| {sweep_name(task, variant)} | left out: {f['left_out']} |" + " |" * (len(policies) + 1))
+                lines.append(f"| {tasks.variant_name(task, variant)} | left out: {f['left_out']} |" + " |" * (len(policies) + 1))
                 continue
             cells = []
             for p in policies:
@@ -215,7 +212,7 @@ def sweep_markdown(cfg, results):
                 sr = [r["success"] for r in runs]
                 clip = np.mean([r["clip_share"] for r in runs]) * 100 if runs else math.nan
                 cells.append(f"{stats.format_interval(*stats.mean_interval(sr))} ({clip:.1f})" if sr else "-")
-            lines.append(f"| {sweep_name(task, variant)} | {f[cfg.reference] * 100:.0f} | {f['clean'] * 100:.0f} | "
+            lines.append(f"| {tasks.variant_name(task, variant)} | {f[cfg.reference] * 100:.0f} | {f['clean'] * 100:.0f} | "
                          + " | ".join(cells) + " |")
         lines.append("")
         for p in policies:
