@@ -1,14 +1,10 @@
 """Compact PPO for PhysGraph and its baselines, and the command line: train, evaluate, play.
 
     python ppo.py --task spread_bread --envs 64     # train into runs/spread_bread_artimano_physgraph_s0
-    python ppo.py --eval runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
+    python ppo.py --eval runs/spread_bread_artimano_physgraph_s0/checkpoint.pt   # [--task T | --variant V]
     python ppo.py --resume runs/spread_bread_artimano_physgraph_s0   # continue an interrupted run
-    python ppo.py --play runs/spread_bread_artimano_physgraph_s0/checkpoint.pt
-    python ppo.py --list-tasks                      # tasks, tools, objects, zero-shot pairs
-    python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --task cut_apple   # zero-shot
-    python ppo.py --eval runs/cut_bread_artimano_physgraph_s0/checkpoint.pt --variant tool_scale=0.8   # a variant
-    python ppo.py --task my_reference.npz           # train on a reference file (docs/tasks.md)
     torchrun --nproc_per_node 2 ppo.py --task spread_bread --envs 32   # one policy, 2 processes
+(--play, --report, --list-tasks, reference files and every flag: docs/training.md.)
 
 One loop, top to bottom: collect_rollout -> rollout_advantages (GAE) -> ppo_update -> log and
 checkpoint, the PPO maths small pure functions beside it; then the evaluation (tools/evaluate.py)
@@ -215,11 +211,8 @@ def kl_adapted_lr(lr, kl_per_dim, kl_target, ceiling, floor=1e-6):
 
 def budget_used(state, args):
     """Share of the run's budget used: training minutes or env steps, whichever is further."""
-    shares = []
-    if args.minutes > 0:
-        shares.append(state["seconds"] / (60 * args.minutes))
-    if args.steps > 0:
-        shares.append(state["env_steps"] / args.steps)
+    shares = [state["seconds"] / (60 * args.minutes)] if args.minutes > 0 else []
+    shares += [state["env_steps"] / args.steps] if args.steps > 0 else []
     return max(shares)
 
 
