@@ -20,6 +20,7 @@ CHART_TICKS = 5                    # about this many ticks per axis
 CHART_FONT = 12                    # px, tick labels and legend; the title is 2 px larger
 CHART_LEGEND_ROW = 18              # px per legend row, under the x label
 CHART_BAND_OPACITY = 0.18          # fill opacity of a series' band
+FLOOR_COLOR = "#777777"            # the dashed replay floor of a chart
 CHART_PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 
 

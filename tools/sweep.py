@@ -28,11 +28,10 @@ import physgraph
 import ppo
 import tasks
 from tools import evaluate, stats
-from tools.draw import CHART_PALETTE, svg_line_chart, svg_panels
+from tools.draw import CHART_PALETTE, FLOOR_COLOR, svg_line_chart, svg_panels
 from tools.replay import FLOOR_CLEAN_SR
 
 BASE = ""                    # the variant text of the task itself: scale 1.0, error seed 0
-FLOOR_COLOR = "#777777"      # the dashed replay floor in the figures
 SWEEP_CHART = (360, 300)     # px of one panel (one scale axis)
 
 

@@ -28,7 +28,7 @@ import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco 
 import ppo
 import tasks
 from tools import evaluate, stats, sweep
-from tools.draw import CHART_PALETTE, svg_line_chart, svg_panels
+from tools.draw import CHART_PALETTE, FLOOR_COLOR, svg_line_chart, svg_panels
 
 
 # ---------------------------------------------------------------------------------------------
@@ -795,16 +795,30 @@ def run_provenance(results):
 
 
 def curve_series(curves, key):
-    """One policy's training curve of progress.csv column `key` over its seeds: at each env-step
-    count, the mean of the seeds that have a value there, and their min and max as the band."""
+    """One policy's curve of column `key` (progress.csv or curve.csv) over its seeds: at each env-step
+    count, the mean of the seeds that have a value there and its 95 % bootstrap interval over them as
+    the band (stats.mean_interval, the table's interval: with three seeds their min and max)."""
     by_step = {}
     for curve in curves:
         for step, value in zip(curve["env_steps"], curve[key]):
             if math.isfinite(value):
                 by_step.setdefault(step, []).append(value)
     steps = sorted(by_step)
-    return {"x": steps, "y": [statistics.fmean(by_step[s]) for s in steps],
-            "band_low": [min(by_step[s]) for s in steps], "band_high": [max(by_step[s]) for s in steps]}
+    intervals = [stats.mean_interval(by_step[s]) for s in steps]
+    return {"x": steps, "y": [i[0] for i in intervals],
+            "band_low": [i[1] for i in intervals], "band_high": [i[2] for i in intervals]}
+
+
+def floor_series(cfg, results, task, hand):
+    """The SR panel's dashed floor: the zero-action replay's SR from perturbed frame 0, the mean over
+    the task's finished runs (they all replay the same starts), across the budget; None without runs."""
+    floors = [metric_of(results[r]["evaluation"], "replay", "mean", "frame0", "success") for r in results
+              if (r.task, r.hand) == (task, hand)]
+    floors = [f for f in floors if f is not None]
+    if not floors:
+        return None
+    return {"label": "zero-action replay (floor)", "color": FLOOR_COLOR, "dashed": True, "x": [0, cfg.steps],
+            "y": [statistics.fmean(floors)] * 2}
 
 
 CURVE_PANELS = (  # (file: progress.csv or curve.csv, its column, panel title, y label, y values the axis shows at least)
@@ -816,7 +830,7 @@ CURVE_SIZE = (480, 320)        # px of one panel
 
 def write_curves(cfg, results):
     """curves_<task>_<hand>.svg (success rate and reward over env steps, one line per policy, the
-    seeds' min-max as a band) for every task and hand with a finished run, and curves.html
+    seeds' 95 % interval as a band, the replay floor dashed) for every task and hand with a finished run, and curves.html
     showing them all. Returns the paths written."""
     paths, sections = [], []
     for task in cfg.tasks:
@@ -828,11 +842,13 @@ def write_curves(cfg, results):
                               for p in cfg.policies]
                 per_policy = [(p, curves) for p, curves in per_policy if curves]
                 if per_policy:
-                    charts.append(svg_line_chart(
-                        f"{task} ({hand}): {title}", "env steps", y_label,
-                        [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
-                          "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)], **curve_series(c, key)}
-                         for p, c in per_policy], *CURVE_SIZE, x_range=(0, cfg.steps), y_range=y_range))
+                    series = [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
+                               "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)], **curve_series(c, key)}
+                              for p, c in per_policy]
+                    floor = floor_series(cfg, results, task, hand) if source == "curve" else None
+                    charts.append(svg_line_chart(f"{task} ({hand}): {title}", "env steps", y_label,
+                                                 series + ([floor] if floor else []), *CURVE_SIZE,
+                                                 x_range=(0, cfg.steps), y_range=y_range))
             if not charts:
                 continue
             svg = svg_panels(charts, *CURVE_SIZE)
@@ -842,7 +858,8 @@ def write_curves(cfg, results):
             sections.append(f"<h2>{xml_escape(task)}, {xml_escape(hand)}</h2>\n{svg}")
     html = ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>PhysGraph table: learning curves</title>"
             "</head><body>\n<h1>Learning curves</h1>\n<p>Made by <code>" + xml_escape(cfg.command) + "</code>; "
-            "the table: <a href=\"table.md\">table.md</a>. Lines: the mean over seeds; bands: their min and max."
+            "the table: <a href=\"table.md\">table.md</a>. Lines: the mean over seeds; bands: its 95 % bootstrap interval over them (with three seeds their min "
+            "and max); dashed: the zero-action replay's SR from perturbed frame 0."
             "</p>\n" + "\n".join(sections) + "\n</body></html>\n")
     ppo.write_atomic(os.path.join(cfg.out, "curves.html"), html)
     return paths + [os.path.join(cfg.out, "curves.html")]
