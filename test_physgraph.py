@@ -1565,7 +1565,7 @@ def test_every_task_builds_its_scene_and_graph_for_every_hand(hand):
 
 RETARGET_TIP_TOLERANCE = 0.04  # m: mean fingertip distance to ArtiMANO's over the reference
 BENCHMARK_CELLS = [("shadow", "cut_bread"), ("shadow", "scoop_bowl"), ("allegro", "cut_bread"),  # docs/hands.md:
-                   ("inspire", "cut_bread")]                                                 # Table II's benchmarks
+                   ("inspire", "cut_bread"), ("inspire", "scoop_bowl")]                      # Table II's benchmarks
 
 
 def test_retargeted_true_grasp_has_its_fingers_moved_out_of_the_parts():
@@ -1663,6 +1663,19 @@ def test_the_benchmark_hands_hold_their_floors(hand, name):
     assert f["clean"]["success_frame0_perturbed"] >= replay_tool.FLOOR_CLEAN_SR
     assert f["demonstration"]["success_frame0_perturbed"] <= replay_tool.FLOOR_DEMONSTRATION_SR
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
+
+
+def test_a_hands_grip_shift_moves_the_tool_in_its_palm_and_keeps_the_tools_motion():
+    """hand_grip_shift (Inspire on scoop_bowl): at every frame of that hand's clean reference the spoon sits
+    at tool_in_palm + the shift in the right palm frame, and the spoon's motion is ArtiMANO's."""
+    task = tasks.get("scoop_bowl")
+    shift = np.array(task.hand_grip_shift["inspire"])
+    for hand, want in (("artimano", task.tool_in_palm[:3]), ("inspire", np.add(task.tool_in_palm[:3], shift))):
+        ref = tasks.load_reference(task, hand, "clean")
+        palm = hands.hand_link_names(tasks.scene_spec(task, hand).compile()).index("rh_palm")
+        in_palm = np.einsum("kji,kj->ki", ref["link_mat"][:, palm], ref["tool_pose"][:, :3] - ref["link_pos"][:, palm])
+        np.testing.assert_allclose(in_palm, np.broadcast_to(want, in_palm.shape), atol=1e-9)
+        np.testing.assert_array_equal(ref["tool_pose"], tasks.load_reference(task, "artimano", "clean")["tool_pose"])
 
 
 def test_a_reference_that_cannot_be_built_is_one_line_and_exit_2(monkeypatch, capfd, tmp_path):

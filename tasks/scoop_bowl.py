@@ -278,6 +278,10 @@ def variant(tool_scale=1.0, object_scale=1.0):
         # Shadow's MLP learns nothing from frame 0 at 1; at 0.75 its curve reaches 0.75 at half the budget
         # (the demonstration replay still fails, 1.7 s); at 0.5 the replay succeeds 0.44 (docs/hands.md).
         hand_error_scale={"shadow": 0.75},
+        # Inspire's coupled fingers, closed onto the handle at ArtiMANO's place, touch it with their first
+        # links only and the spoon turns out of the grip (clean replay 0.00). 2.15 cm nearer the wrist and
+        # 5 mm off the palm their tips close on it: clean replay 1.00 (1.00 from 2.1 to 2.25 cm; docs/hands.md).
+        hand_grip_shift={"inspire": (-0.0215, 0.0, -0.005)},
         close=RIGHT_THUMB_CLOSE,
     )
 
