@@ -1565,7 +1565,7 @@ def test_every_task_builds_its_scene_and_graph_for_every_hand(hand):
 
 RETARGET_TIP_TOLERANCE = 0.04  # m: mean fingertip distance to ArtiMANO's over the reference
 BENCHMARK_CELLS = [("shadow", "cut_bread"), ("shadow", "scoop_bowl"), ("allegro", "cut_bread"),  # docs/hands.md:
-                   ("inspire", "cut_bread"), ("inspire", "scoop_bowl")]                      # Table II's benchmarks
+                   ("allegro", "scoop_bowl"), ("inspire", "cut_bread"), ("inspire", "scoop_bowl")]   # Table II's
 
 
 def test_retargeted_true_grasp_has_its_fingers_moved_out_of_the_parts():
@@ -1665,17 +1665,21 @@ def test_the_benchmark_hands_hold_their_floors(hand, name):
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
 
 
-def test_a_hands_grip_shift_moves_the_tool_in_its_palm_and_keeps_the_tools_motion():
-    """hand_grip_shift (Inspire on scoop_bowl): at every frame of that hand's clean reference the spoon sits
-    at tool_in_palm + the shift in the right palm frame, and the spoon's motion is ArtiMANO's."""
-    task = tasks.get("scoop_bowl")
-    shift = np.array(task.hand_grip_shift["inspire"])
-    for hand, want in (("artimano", task.tool_in_palm[:3]), ("inspire", np.add(task.tool_in_palm[:3], shift))):
-        ref = tasks.load_reference(task, hand, "clean")
-        palm = hands.hand_link_names(tasks.scene_spec(task, hand).compile()).index("rh_palm")
-        in_palm = np.einsum("kji,kj->ki", ref["link_mat"][:, palm], ref["tool_pose"][:, :3] - ref["link_pos"][:, palm])
-        np.testing.assert_allclose(in_palm, np.broadcast_to(want, in_palm.shape), atol=1e-9)
-        np.testing.assert_array_equal(ref["tool_pose"], tasks.load_reference(task, "artimano", "clean")["tool_pose"])
+def test_a_hands_grip_shift_moves_the_part_in_its_palm_and_keeps_the_parts_motion():
+    """hand_grip_shift (scoop_bowl: Inspire's right hand, Allegro's both): at every frame of that hand's clean
+    reference the part sits at its pose in the palm + the shift in that palm's frame (along the palm normal
+    it may move out further, as for every retargeted grasp), and the parts' motion is ArtiMANO's."""
+    task, source = tasks.get("scoop_bowl"), tasks.load_reference(tasks.get("scoop_bowl"), "artimano", "clean")
+    shifted = [(hand, side) for hand in task.hand_grip_shift for side in task.hand_grip_shift[hand]]
+    assert sorted(shifted) == [("allegro", "lh"), ("allegro", "rh"), ("inspire", "rh")]
+    for hand, side in shifted:
+        ref, names = tasks.load_reference(task, hand, "clean"), hands.hand_link_names(tasks.scene_spec(task, hand).compile())
+        part, in_palm = ("tool_pose", task.tool_in_palm) if side == "rh" else ("object_pose", task.object_in_palm)
+        palm, want = names.index(f"{side}_palm"), np.add(in_palm[:3], task.hand_grip_shift[hand][side])
+        held = np.einsum("kji,kj->ki", ref["link_mat"][:, palm], ref[part][:, :3] - ref["link_pos"][:, palm])  # (K, 3)
+        np.testing.assert_allclose(held[:, :2], np.broadcast_to(want[:2], held[:, :2].shape), atol=1e-9)
+        assert (held[:, 2] <= want[2] + 1e-9).all()                       # the palm normal is -z: out is down
+        np.testing.assert_array_equal(ref[part], source[part])
 
 
 def test_a_reference_that_cannot_be_built_is_one_line_and_exit_2(monkeypatch, capfd, tmp_path):

@@ -384,7 +384,7 @@ def _fingertip_error(model, ref, source):
 def retarget_reference(task, hand, source):
     """A task's reference for `hand` from the source hand's reference `source` (SOURCE_HAND's):
     1. the wrist keeps the source's palm pose, so the part keeps its pose in the palm (but for the
-       task's `hand_grip_shift` of this hand: the tool moved in the right palm, the wrist with it);
+       task's `hand_grip_shift` of this hand: the part moved in that palm, the wrist with it);
     2. the fingertips are fitted to the source's at frame 0 (the grasps are rigid in the palm or
        follow the tool's joint, so one fit per hand serves every frame), and the part moves out
        along the palm normal where the grasp closed from that fit cannot leave it (`_fit_grasp`);
@@ -394,9 +394,9 @@ def retarget_reference(task, hand, source):
        true grasp the demonstration recipe starts from).
     The fingertip error against the source's, over all frames, is printed and kept in the reference."""
     source_links = hands.hand_link_names(scene_spec(task, SOURCE_HAND).compile())
-    if hand in task.hand_grip_shift:   # the tool elsewhere in this hand's palm; its motion stays
-        pose = np.r_[np.add(task.tool_in_palm[:3], task.hand_grip_shift[hand]), task.tool_in_palm[3:]]
-        task = replace(task, tool_in_palm=tuple(pose))
+    shift = task.hand_grip_shift.get(hand, {})   # the parts elsewhere in this hand's palms; their motion stays
+    moved = lambda pose, side: tuple(np.r_[np.add(pose[:3], shift.get(side, (0.0, 0.0, 0.0))), pose[3:]])
+    task = replace(task, tool_in_palm=moved(task.tool_in_palm, "rh"), object_in_palm=moved(task.object_in_palm, "lh"))
     model = scene_spec(task, hand).compile()
     data = mujoco.MjData(model)
     grasps = {side: _fit_grasp(model, data, task, side, source, source_links.index(f"{side}_palm"), f"{task.name}/{hand}")

@@ -48,9 +48,9 @@ class Task:
     hand_error_scale: Dict[str, float] = field(default_factory=dict)  # per hand, a further factor on them (by measurement)
     hand_preload_share: Dict[str, float] = field(default_factory=dict)  # per hand, share of the clean pre-load the
     # demonstration's true grasp keeps, for a hand whose grasp at contact alone does not hold the part (by measurement)
-    hand_grip_shift: Dict[str, Tuple[float, float, float]] = field(default_factory=dict)  # per hand, the tool's
-    # place in the right palm moved by this (m, palm frame) from tool_in_palm, for a hand whose fingers do not
-    # hold it where ArtiMANO's do (by measurement); the tool's motion stays, the wrist follows from it
+    hand_grip_shift: Dict[str, Dict[str, Tuple[float, float, float]]] = field(default_factory=dict)  # per hand and
+    # side ('rh': the tool, 'lh': the object), the part's place in that palm moved by this (m, palm frame), for a
+    # hand whose fingers do not hold it where ArtiMANO's do (by measurement); its motion stays, the wrist follows
     capture: str = ""  # the name that seeds the demonstration's errors ('': name); a variant keeps its task's
 
 
