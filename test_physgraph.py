@@ -1665,13 +1665,15 @@ def test_the_benchmark_hands_hold_their_floors(hand, name):
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
 
 
-def test_a_hands_grip_shift_moves_the_part_in_its_palm_and_keeps_the_parts_motion():
-    """hand_grip_shift (scoop_bowl: Inspire's right hand, Allegro's both): at every frame of that hand's clean
-    reference the part sits at its pose in the palm + the shift in that palm's frame (along the palm normal
-    it may move out further, as for every retargeted grasp), and the parts' motion is ArtiMANO's."""
-    task, source = tasks.get("scoop_bowl"), tasks.load_reference(tasks.get("scoop_bowl"), "artimano", "clean")
-    shifted = [(hand, side) for hand in task.hand_grip_shift for side in task.hand_grip_shift[hand]]
-    assert sorted(shifted) == [("allegro", "lh"), ("allegro", "rh"), ("inspire", "rh")]
+@pytest.mark.parametrize("name, shifted", [("cut_bread", [("inspire", "rh")]),
+                                           ("scoop_bowl", [("allegro", "lh"), ("allegro", "rh"), ("inspire", "rh")])])
+def test_a_hands_grip_shift_moves_the_part_in_its_palm_and_keeps_the_parts_motion(name, shifted):
+    """hand_grip_shift (cut_bread: Inspire's right hand; scoop_bowl: Inspire's right hand, Allegro's both): at
+    every frame of that hand's clean reference the part sits at its pose in the palm + the shift in that palm's
+    frame (along the palm normal it may move out further, as for every retargeted grasp), and the parts'
+    motion is ArtiMANO's."""
+    task, source = tasks.get(name), tasks.load_reference(tasks.get(name), "artimano", "clean")
+    assert sorted((hand, side) for hand in task.hand_grip_shift for side in task.hand_grip_shift[hand]) == shifted
     for hand, side in shifted:
         ref, names = tasks.load_reference(task, hand, "clean"), hands.hand_link_names(tasks.scene_spec(task, hand).compile())
         part, in_palm = ("tool_pose", task.tool_in_palm) if side == "rh" else ("object_pose", task.object_in_palm)

@@ -141,9 +141,13 @@ def variant(tool_scale=1.0, object_scale=1.0):
         # from frame 0 in 15 of 16 episodes); at 1.25 it fails from frame 0 after 0.5 s. Shadow's MLP
         # learns nothing from frame 0 at 1 and 0.77 at 0.75; at 0.5 its replay succeeds (docs/hands.md).
         hand_error_scale={"allegro": 1.25, "shadow": 0.75},
-        # Inspire's grasp at contact alone lets the knife turn out within 0.48 s even without errors; with
-        # 0.75 of the clean pre-load it holds (1.00 of 16), and with the errors fails after 0.44 s (docs/hands.md).
+        # Inspire's grasp at contact alone let the knife turn out within 0.48 s even without errors; with
+        # 0.75 of the clean pre-load it held (1.00 of 16), and with the errors failed after 0.44 s (docs/hands.md).
         hand_preload_share={"inspire": 0.75},
+        # At ArtiMANO's place only Inspire's thumb tip touches the handle (the others 2.1-6.8 mm off) and the
+        # knife turns out of its MLP's grip; 1.25 cm nearer the wrist all five close on it, and the
+        # demonstration holds it 2.7 s instead of 0.44 (clean 1.00 from 0.75 to 2 cm; docs/hands.md).
+        hand_grip_shift={"inspire": {"rh": (-0.0125, 0.0, 0.0)}},
     )
 
 
