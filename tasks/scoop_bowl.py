@@ -283,8 +283,8 @@ def variant(tool_scale=1.0, object_scale=1.0):
         # handle with their first links only and the spoon turns out (clean replay 0.00); 2.15 cm nearer the
         # wrist and 5 mm off the palm their tips close on it (1.00; 1.00 from 2.1 to 2.25 cm). Allegro: its
         # right index runs into the bowl in the first sweep (0.00); 2.5 cm further back along the handle and
-        # 5 mm off the palm it clears it, and with its left palm 1 cm further along the rim the perturbed
-        # starts keep the bowl (1.00; 1.00 from 2 to 3 cm and from 0.75 to 1.5 cm).
+        # 5 mm off the palm the right hand keeps the spoon, and with its left palm 1 cm further along the rim
+        # the perturbed starts keep the bowl (1.00; 1.00 from 2 to 3 cm and from 0.75 to 1.5 cm).
         hand_grip_shift={"inspire": {"rh": (-0.0215, 0.0, -0.005)},
                          "allegro": {"rh": (0.0, 0.025, -0.005), "lh": (-0.01, 0.0, 0.0)}},
         close=RIGHT_THUMB_CLOSE,
