@@ -3203,7 +3203,7 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     assert len(lines) == 2 and lines[0].get("stroke-dasharray") is None and lines[1].get("stroke-dasharray")
     assert "zero-action replay (floor)" in ET.tostring(sr_panel, encoding="unicode")
     band = table_tool.curve_series([{"env_steps": [1, 2], "v": [0.0, 1.0]}, {"env_steps": [1, 2], "v": [1.0, 1.0]},
-                                    {"env_steps": [1], "v": [0.5]}], "v")   # 3 seeds at 1, 2 at 2
+                                    {"env_steps": [1], "v": [0.5]}], "v", interval=True)   # 3 seeds at 1, 2 at 2
     assert band["y"] == [0.5, 1.0] and (band["band_low"], band["band_high"]) == ([0.0, 1.0], [1.0, 1.0])
 
 

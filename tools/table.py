@@ -794,19 +794,20 @@ def run_provenance(results):
     return "; ".join(f"{key}: {n} run(s)" for key, n in sorted(found.items())) or "none yet"
 
 
-def curve_series(curves, key):
+def curve_series(curves, key, interval=False):
     """One policy's curve of column `key` (progress.csv or curve.csv) over its seeds: at each env-step
-    count, the mean of the seeds that have a value there and its 95 % bootstrap interval over them as
-    the band (stats.mean_interval, the table's interval: with three seeds their min and max)."""
+    count, the mean of the seeds that have a value there, and as the band their min and max or, with
+    interval, the mean's 95 % bootstrap interval (stats.mean_interval, the table's own: with three
+    seeds the same min and max; for the few curve-check points, not every training iteration)."""
     by_step = {}
     for curve in curves:
         for step, value in zip(curve["env_steps"], curve[key]):
             if math.isfinite(value):
                 by_step.setdefault(step, []).append(value)
     steps = sorted(by_step)
-    intervals = [stats.mean_interval(by_step[s]) for s in steps]
-    return {"x": steps, "y": [i[0] for i in intervals],
-            "band_low": [i[1] for i in intervals], "band_high": [i[2] for i in intervals]}
+    bands = [stats.mean_interval(by_step[s]) if interval else
+             (statistics.fmean(by_step[s]), min(by_step[s]), max(by_step[s])) for s in steps]
+    return {"x": steps, "y": [b[0] for b in bands], "band_low": [b[1] for b in bands], "band_high": [b[2] for b in bands]}
 
 
 def floor_series(cfg, results, task, hand):
@@ -829,9 +830,9 @@ CURVE_SIZE = (480, 320)        # px of one panel
 
 
 def write_curves(cfg, results):
-    """curves_<task>_<hand>.svg (success rate and reward over env steps, one line per policy, the
-    seeds' 95 % interval as a band, the replay floor dashed) for every task and hand with a finished run, and curves.html
-    showing them all. Returns the paths written."""
+    """curves_<task>_<hand>.svg (success rate and reward over env steps, one line per policy, a band over
+    its seeds, the replay floor dashed under the curve checks) for every task and hand with a finished
+    run, and curves.html showing them all. Returns the paths written."""
     paths, sections = [], []
     for task in cfg.tasks:
         for hand in cfg.hands:
@@ -843,7 +844,8 @@ def write_curves(cfg, results):
                 per_policy = [(p, curves) for p, curves in per_policy if curves]
                 if per_policy:
                     series = [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
-                               "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)], **curve_series(c, key)}
+                               "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
+                               **curve_series(c, key, interval=source == "curve")}
                               for p, c in per_policy]
                     floor = floor_series(cfg, results, task, hand) if source == "curve" else None
                     charts.append(svg_line_chart(f"{task} ({hand}): {title}", "env steps", y_label,
@@ -858,8 +860,9 @@ def write_curves(cfg, results):
             sections.append(f"<h2>{xml_escape(task)}, {xml_escape(hand)}</h2>\n{svg}")
     html = ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>PhysGraph table: learning curves</title>"
             "</head><body>\n<h1>Learning curves</h1>\n<p>Made by <code>" + xml_escape(cfg.command) + "</code>; "
-            "the table: <a href=\"table.md\">table.md</a>. Lines: the mean over seeds; bands: its 95 % bootstrap interval over them (with three seeds their min "
-            "and max); dashed: the zero-action replay's SR from perturbed frame 0."
+            "the table: <a href=\"table.md\">table.md</a>. Lines: the mean over seeds; bands: for the SR checks "
+            "the mean's 95 % bootstrap interval (with three seeds their min and max), for the training curves "
+            "the seeds' min and max; dashed: the zero-action replay's SR from perturbed frame 0."
             "</p>\n" + "\n".join(sections) + "\n</body></html>\n")
     ppo.write_atomic(os.path.join(cfg.out, "curves.html"), html)
     return paths + [os.path.join(cfg.out, "curves.html")]
