@@ -2099,7 +2099,7 @@ def test_every_policy_trains_on_the_shape_layout_and_physgraph_evaluates(policy,
 @pytest.mark.slow
 def test_training_and_evaluation_run_on_a_reference_file(reference_file, tmp_path, capfd):
     out = str(tmp_path / "from_file")
-    assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--out", out]) == 0
+    assert ppo.main(TINY + ["--steps", "32", "--task", reference_file, "--no-report", "--out", out]) == 0
     ckpt = torch.load(os.path.join(out, "checkpoint.pt"), weights_only=False)
     assert ckpt["meta"]["task"] == reference_file and ckpt["meta"]["node_names"][-2:] == ["spoon", "bread"]
     assert "| zero-action replay | frame 0 (perturbed) |" in capfd.readouterr().out
@@ -2370,12 +2370,13 @@ def test_precision_flag_reaches_the_policy_and_its_evaluation(tmp_path, capfd):
 def test_precision_auto_follows_the_hardware_and_an_explicit_flag_wins(tmp_path, monkeypatch, native):
     """auto is bf16 where torch reports AVX512-BF16 or AMX, else fp32 (also on CUDA: the bf16 path is CPU
     autocast); the run's first
-    line, its checkpoint and its evaluation.json say which ran and why; --precision X still wins."""
+    line, its checkpoint and its evaluation.json say which ran and why; --precision X still wins over it."""
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     assert ppo.Args().precision == "auto" and ppo.resolve_precision("auto")[0] == ("bf16" if native else "fp32")
     assert ppo.resolve_precision("auto", "cuda")[0] == "fp32"
-    for flag, want in (("auto", "bf16" if native else "fp32"), ("fp32", "fp32"), ("bf16", "bf16")):
+    other = "fp32" if native else "bf16"   # the explicit flag that differs from auto's choice
+    for flag, want in (("auto", "bf16" if native else "fp32"), (other, other)):
         out = str(tmp_path / flag)
         printed = io.StringIO()
         evaluated = flag == "auto"   # the evaluation's provenance once: it is the run's (prov passed through)
