@@ -125,8 +125,13 @@ def _pinned_step(model, data, pin):
 
 def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
     """Drive the finger commands ctrl (G,) towards target at CLOSE_SPEED; joint k stops when its
-    own link touches the part, or when it stalls behind its command. Returns which stopped so."""
+    own link touches the part, or when it stalls behind its command. Returns which stopped so, or
+    end with a link of a joint coupled to them on the part (a coupled finger may close to its limit,
+    its distal link pressing into the part, without its first link touching or stalling)."""
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in hj.finger_names]]
+    body_at_qpos = dict(zip(model.jnt_qposadr.tolist(), model.jnt_bodyid.tolist()))
+    follower_links = [{body_at_qpos[f] for f, lead in zip(hj.follower_qpos.tolist(), hj.leader_qpos.tolist()) if lead == adr}
+                      for adr in hj.qpos[hj.finger].tolist()]
     moving = np.ones(len(ctrl), bool)
     touched = np.zeros(len(ctrl), bool)
     for _ in range(int(CLOSE_SECONDS * FPS)):
@@ -142,7 +147,7 @@ def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
         moving &= ~hit & ~stalled & (np.abs(target - ctrl) > 1e-9)
         if not moving.any():
             break
-    return touched
+    return touched | np.array([bool(links & contact_bodies) for links in follower_links])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -278,6 +278,10 @@ def variant(tool_scale=1.0, object_scale=1.0):
         # Shadow's MLP learns nothing from frame 0 at 1; at 0.75 its curve reaches 0.75 at half the budget
         # (the demonstration replay still fails, 1.7 s); at 0.5 the replay succeeds 0.44 (docs/hands.md).
         hand_error_scale={"shadow": 0.75},
+        # Inspire's grasp at contact alone keeps the spoon in 10 of 16 replays without errors (lost contact);
+        # with 0.5 of the clean pre-load in 16 of 16 (0.375: 15), and with the errors it fails after 0.80 s
+        # (docs/hands.md).
+        hand_preload_share={"inspire": 0.5},
         # Where the hand holds the parts, for hands whose grip at ArtiMANO's place does not follow the clean
         # motion (docs/hands.md, "Which hand x task is a benchmark"). Inspire: its coupled fingers touch the
         # handle with their first links only and the spoon turns out (clean replay 0.00); 2.15 cm nearer the
