@@ -1665,6 +1665,27 @@ def test_the_benchmark_hands_hold_their_floors(hand, name):
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
 
 
+def test_a_coupled_finger_closed_to_its_limit_with_its_tip_on_the_part_squeezes_it():
+    """Inspire's fingers are coupled (the distal joint follows the proximal one): on scoop_bowl its four right
+    fingers close to about their 1.62 rad limit with only their tips on the spoon's handle, their first links
+    neither touching nor stalling. They count as squeezing it: the clean reference's targets pass the true
+    grasp's on each of them with room left below its limit (the middle finger's contact is at it), never
+    past the joint range, and in the true grasp each tip rests on the handle."""
+    task = tasks.get("scoop_bowl")
+    ref = tasks.load_reference(task, "inspire", "clean")
+    model = tasks.scene_spec(task, "inspire").compile()
+    hj = hands.hand_joints(model, "rh")
+    four = np.array([n.endswith("_mcp") and "thumb" not in n for n in hj.finger_names])
+    ctrl, contact = ref["ctrl"][:, hj.ctrl[hj.finger][four]], ref["contact_ctrl"][:, hj.ctrl[hj.finger][four]]
+    upper = hj.upper[hj.finger][four]
+    room = (contact < upper - 1e-3).all(0)
+    assert four.sum() == 4 and room.sum() >= 3 and (ctrl[:, room] > contact[:, room] + 1e-3).all()
+    assert (ctrl >= contact).all() and (ctrl <= upper + 1e-9).all()
+    tips = [hj.fingers.index(f) for f in ("index", "middle", "ring", "pinky")]
+    demonstration = tasks.load_reference(task, "inspire", "demonstration")   # its clean_tip_dist: the true grasp's
+    assert (demonstration["clean_tip_dist"][0, tips] <= 0.0005).all()
+
+
 @pytest.mark.parametrize("name, shifted", [("cut_bread", [("inspire", "rh")]),
                                            ("scoop_bowl", [("allegro", "lh"), ("allegro", "rh"), ("inspire", "rh")])])
 def test_a_hands_grip_shift_moves_the_part_in_its_palm_and_keeps_the_parts_motion(name, shifted):
