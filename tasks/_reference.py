@@ -139,7 +139,8 @@ def _add_preload_per_finger(model, hjs, task, ref, side, grip, squeezes):
     """_add_preload finger by finger, for a retargeted grasp: each finger's squeezing joints get the
     largest squeeze of PRELOAD_CHOICES that keeps that finger's own links within PRELOAD_PENETRATION
     (one long finger on a blade, Inspire's thumb on cut_bread, would otherwise leave the whole hand
-    without any); returns the mean squeeze (rad) of the fingers that squeeze."""
+    without any); returns the mean squeeze (rad) the fingers that squeeze get past contact, within
+    their joint range (a finger at its limit at contact gets none)."""
     hj = hjs[hands.SIDES.index(side)]
     data = mujoco.MjData(model)
     part_bodies = hands.subtree_bodies(model, held_part(task, side)[0])
@@ -155,7 +156,8 @@ def _add_preload_per_finger(model, hjs, task, ref, side, grip, squeezes):
                                                                   hj.upper[hj.finger][joints])
             if _deepest_every_few_frames(model, data, hjs, task, ref, links, part_bodies) <= PRELOAD_PENETRATION:
                 break
-        chosen.append(squeeze)
+        contact = np.clip(grip[:, joints], hj.lower[hj.finger][joints], hj.upper[hj.finger][joints])
+        chosen.append(float(np.mean(ref["ctrl"][:, hj.ctrl[hj.finger][joints]] - contact)))
     return float(np.mean(chosen)) if chosen else 0.0
 
 
