@@ -384,7 +384,7 @@ def setup_run(args):
     args = dataclasses.replace(args, precision=precision)        # the checkpoint keeps what ran
     torch.manual_seed(args.seed)                       # the same initial weights on every rank
     run_dir = args.resume or args.out or os.path.join(   # the name bench.py table gives the run
-        "runs", f"{task_label(args.task)}_{args.hand}_{args.policy}_s{args.seed}")
+        "runs", f"{tasks.task_label(args.task)}_{args.hand}_{args.policy}_s{args.seed}")
     if not args.resume and not args.overwrite and os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
         raise UsageError(f"{run_dir} already holds a trained run: continue it with --resume {run_dir}, train "
                          f"elsewhere with --out DIR, or replace it with --overwrite")
@@ -700,21 +700,12 @@ def run_tool(module, *argv):
 
 def open_env(args, **kwargs):
     """envlib.Env of args' task (or its --variant), hand, reference recipe and token layout (a bad reference
-    file, or a reference that cannot be built, tasks.ReferenceBuildError: UsageError)."""
+    file, or a reference that cannot be built: UsageError)."""
     try:
         return envlib.Env(tasks.get(args.task, args.variant) if args.variant else args.task, args.hand,
                           reference=args.reference, tokens=args.tokens, **kwargs)
-    except tasks.ReferenceBuildError as exc:
+    except (tasks.ReferenceFileError, tasks.ReferenceBuildError) as exc:
         raise UsageError(str(exc)) from None
-    except ValueError as exc:
-        if args.task.endswith(".npz"):
-            raise UsageError(str(exc)) from None
-        raise
-
-
-def task_label(task):
-    """A task name, or a reference file's name without folder and extension."""
-    return os.path.splitext(os.path.basename(task))[0] if task.endswith(".npz") else task
 
 
 RESUME_OVERRIDES = ("resume", "steps", "minutes", "device", "threads", "physics_threads", "no_eval", "no_report",

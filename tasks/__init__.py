@@ -45,7 +45,8 @@ from tasks._demonstration import (DEMONSTRATION_ERRORS, DemonstrationErrors, dem
                                   penetration_report)
 from tasks._reference import (MAX_PENETRATION, RECIPES, SOURCE_HAND, Grasp, ReferenceBuildError,  # noqa: F401
                               demonstration_reference, load_reference, retarget_reference, synthesise_reference)
-from tasks._reference_file import REFERENCE_FILE_SCHEMA, reference_from_file, save_reference_file  # noqa: F401
+from tasks._reference_file import (REFERENCE_FILE_SCHEMA, ReferenceFileError, reference_from_file,  # noqa: F401
+                                   save_reference_file, task_label)
 from tasks._shape import SHAPE_DIM, shape_features  # noqa: F401
 
 

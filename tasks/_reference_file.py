@@ -6,11 +6,13 @@
 Data flow: a file holds, per frame at its own rate, each palm's world pose, the hand's finger
 joint angles by name, and the tool's and object's poses (and an articulated tool's joints), for
 the scene of a task in tasks/. Loading checks every key against REFERENCE_FILE_SCHEMA (one
-ValueError naming the key and its expected shape per problem), resamples to 60 Hz, turns palm
-poses into wrist actuator targets and finger angles into finger targets, and runs the same
-per-frame kinematics as a synthesised reference (tasks/_reference.py). A file is a demonstration:
-its penetration is measured (`penetration`, see tasks.penetration_report), not refused.
+ReferenceFileError, a ValueError, naming the key and its expected shape per problem), resamples
+to 60 Hz, turns palm poses into wrist actuator targets and finger angles into finger targets, and
+runs the same per-frame kinematics as a synthesised reference (tasks/_reference.py). A file is a
+demonstration: its penetration is measured (`penetration`, see tasks.penetration_report), not refused.
 """
+import os
+
 import numpy as np
 
 import hands
@@ -18,6 +20,15 @@ from hands.rotation import mat_to_quat, quat_to_mat
 from tasks._reference import reference_kinematics
 from tasks._scene import scene_spec, wrist_ctrl
 from tasks._task import FPS, get
+
+
+class ReferenceFileError(ValueError):
+    """A reference file that cannot be read or does not follow REFERENCE_FILE_SCHEMA: one line naming the file."""
+
+
+def task_label(task):
+    """A task name, or a reference file's name without folder and extension."""
+    return os.path.splitext(os.path.basename(task))[0] if task.endswith(".npz") else task
 
 # key -> (shape, meaning); K frames, G finger joints of the hand, R tool joints; {side} is rh / lh.
 REFERENCE_FILE_SCHEMA = {
@@ -92,16 +103,16 @@ def _resample_pose(pose, fps):
 # Loading: read, check against the schema, resample, kinematics
 
 def _read(path):
-    """The file's arrays {key: array}; ValueError if it is not a readable .npz without pickles."""
+    """The file's arrays {key: array}; ReferenceFileError if it is not a readable .npz without pickles."""
     try:
         f = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read reference file {path}: {e}") from None
+        raise ReferenceFileError(f"cannot read reference file {path}: {e}") from None
     try:
         with f:
             return {k: f[k] for k in f.files}
     except ValueError as e:  # e.g. object arrays, which need pickle
-        raise ValueError(f"cannot read reference file {path}: {e}") from None
+        raise ReferenceFileError(f"cannot read reference file {path}: {e}") from None
 
 
 def _check_task(path, data, hand):
@@ -109,19 +120,22 @@ def _check_task(path, data, hand):
     missing = [k for k in _schema_keys() if k not in data]
     if missing:
         shape, meaning = _schema_entry(missing[0])
-        raise ValueError(f"{path}: missing key '{missing[0]}' ({meaning}; expected shape {_shape_text(shape)})")
+        raise ReferenceFileError(f"{path}: missing key '{missing[0]}' ({meaning}; expected shape {_shape_text(shape)})")
     text = {k: str(data[k]) for k in TEXT_KEYS}
-    task = get(text["task"])
+    try:
+        task = get(text["task"])
+    except ValueError as e:   # a task this code does not have
+        raise ReferenceFileError(f"{path}: {e}") from None
     for key, want in (("tool", task.tool_name), ("object", task.object_name), ("hand", hand)):
         if text[key] != want:
-            raise ValueError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} needs '{want}'")
+            raise ReferenceFileError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} needs '{want}'")
     return task
 
 
 def _check_arrays(path, data, task):
     """Shapes, dtypes, finite values and non-zero quaternions of every key; returns fps."""
     if data["tool_pose"].ndim != 2 or data["tool_pose"].shape[1] != 7 or len(data["tool_pose"]) < 2:
-        raise ValueError(f"{path}: key 'tool_pose' has shape {data['tool_pose'].shape}; expected (K, 7) with K >= 2 frames")
+        raise ReferenceFileError(f"{path}: key 'tool_pose' has shape {data['tool_pose'].shape}; expected (K, 7) with K >= 2 frames")
     K = len(data["tool_pose"])  # the number of frames, which every other key must match
     sizes = {"K": K, "R": len(task.tool_joints)}
     for key in _schema_keys():
@@ -130,26 +144,26 @@ def _check_arrays(path, data, task):
         if key.endswith("finger_names") or key.endswith("finger_qpos"):  # G is the file's own
             names = data[key.replace("qpos", "names")]
             if names.ndim != 1 or names.dtype.kind != "U":
-                raise ValueError(f"{path}: key '{key.replace('qpos', 'names')}' must be a list of joint names of shape (G,), "
+                raise ReferenceFileError(f"{path}: key '{key.replace('qpos', 'names')}' must be a list of joint names of shape (G,), "
                                  f"got {names.dtype} of shape {names.shape}")
             want = tuple(len(names) if d == "G" else w for d, w in zip(shape, want))
         value = data[key]
         if value.shape != want or (value.dtype.kind not in "fiu" and key not in TEXT_KEYS and not key.endswith("names")):
-            raise ValueError(f"{path}: key '{key}' has shape {value.shape} and dtype {value.dtype}; expected "
+            raise ReferenceFileError(f"{path}: key '{key}' has shape {value.shape} and dtype {value.dtype}; expected "
                              f"{'names' if key.endswith('names') else 'numbers'} of shape {want} = {_shape_text(shape)} "
                              f"(K = {K} frames from tool_pose)")
         if value.dtype.kind in "fiu" and not np.isfinite(value).all():
-            raise ValueError(f"{path}: key '{key}' contains NaN or infinite values")
+            raise ReferenceFileError(f"{path}: key '{key}' contains NaN or infinite values")
     for key, columns in (("rh_wrist_quat", slice(None)), ("lh_wrist_quat", slice(None)),
                          ("tool_pose", slice(3, 7)), ("object_pose", slice(3, 7))):
         short = np.linalg.norm(data[key][:, columns], axis=1) < MIN_QUAT_NORM
         if short.any():
-            raise ValueError(f"{path}: key '{key}' has a zero quaternion (w x y z) at frame {int(np.argmax(short))}")
+            raise ReferenceFileError(f"{path}: key '{key}' has a zero quaternion (w x y z) at frame {int(np.argmax(short))}")
     fps = float(data["fps"])
     if not fps > 0:
-        raise ValueError(f"{path}: fps must be positive, got {fps}")
+        raise ReferenceFileError(f"{path}: fps must be positive, got {fps}")
     if (K - 1) / fps * FPS < 1:
-        raise ValueError(f"{path}: {K} frames at {fps:g} Hz last less than two frames at {FPS:g} Hz")
+        raise ReferenceFileError(f"{path}: {K} frames at {fps:g} Hz last less than two frames at {FPS:g} Hz")
     return fps
 
 
@@ -159,22 +173,22 @@ def _finger_targets(path, data, hj, side, hand, fps):
     for name in names:
         if name not in hj.finger_names or names.count(name) > 1:
             why = "appears twice" if name in hj.finger_names else f"is not an actuated finger joint of hand {hand}"
-            raise ValueError(f"{path}: {side}_finger_names: '{name}' {why}")
+            raise ReferenceFileError(f"{path}: {side}_finger_names: '{name}' {why}")
     q = _resample(data[f"{side}_finger_qpos"], fps)
     targets = {}
     for k in hj.finger:
         if hj.names[k] not in names:
-            raise ValueError(f"{path}: {side}_finger_names lacks joint '{hj.names[k]}' of hand {hand}")
+            raise ReferenceFileError(f"{path}: {side}_finger_names lacks joint '{hj.names[k]}' of hand {hand}")
         column = q[:, names.index(hj.names[k])]
         if (column < hj.lower[k] - RANGE_SLACK).any() or (column > hj.upper[k] + RANGE_SLACK).any():
-            raise ValueError(f"{path}: {side}_finger_qpos of '{hj.names[k]}' leaves its range "
+            raise ReferenceFileError(f"{path}: {side}_finger_qpos of '{hj.names[k]}' leaves its range "
                              f"[{hj.lower[k]:.2f}, {hj.upper[k]:.2f}] rad")
         targets[hj.ctrl[k]] = column
     return targets
 
 
 def reference_from_file(path, hand):
-    """(task, reference) from an .npz in the schema above; one clear ValueError per problem."""
+    """(task, reference) from an .npz in the schema above; one clear ReferenceFileError per problem."""
     data = _read(path)
     task = _check_task(path, data, hand)
     fps = _check_arrays(path, data, task)

@@ -332,7 +332,7 @@ def report_header(run_dir, progress, policy, args):
     trained = (f"{trained_steps(progress):,} env steps in {progress['seconds'][-1] / 60:.1f} min"
                if progress["env_steps"] else "not trained")
     size = "" if args.policy == "mlp" else f" ({args.preset})"
-    return (f"<h1>{xml_escape(args.policy)} on {xml_escape(ppo.task_label(args.task))}</h1>"
+    return (f"<h1>{xml_escape(args.policy)} on {xml_escape(tasks.task_label(args.task))}</h1>"
             f"<p>{xml_escape(run_dir)}: hand {args.hand}, {args.reference} reference, policy {args.policy}{size}, "
             f"{physgraph.count_parameters(policy):,} parameters, seed {args.seed}; {trained}.</p>")
 
