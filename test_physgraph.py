@@ -1665,6 +1665,27 @@ def test_the_benchmark_hands_hold_their_floors(hand, name):
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]
 
 
+def test_the_back_offs_collision_model_finds_the_same_contacts_among_its_bodies():
+    """colliding_only (the back-off's faster penetration checks): in Shadow's cut_bread clean reference at
+    frame 0, the model in which only the right hand and the knife collide finds exactly the full model's
+    contacts among them (the same geom pairs and depths, so the same deepest penetration), and nothing else."""
+    from tasks._scene import colliding_only, kinematics_and_contacts
+    task = tasks.get("cut_bread")
+    ref = tasks.load_reference(task, "shadow", "clean")
+    model = tasks.scene_spec(task, "shadow").compile()
+    data, hjs = mujoco.MjData(model), [hands.hand_joints(model, s) for s in hands.SIDES]
+    data.qpos[:] = tasks.scene_qpos(model, hjs, task, ref, 0)
+    bodies = hands.subtree_bodies(model, "rh_palm") | hands.subtree_bodies(model, task.tool_name)
+    contacts = []
+    for m in (model, colliding_only(model, bodies)):
+        kinematics_and_contacts(m, data)
+        contacts.append(sorted((tuple(sorted(int(g) for g in c.geom)), float(c.dist)) for c in data.contact[: data.ncon]))
+    among = [c for c in contacts[0] if all(model.geom_bodyid[g] in bodies for g in c[0])]
+    assert among and contacts[1] == among and len(contacts[0]) > len(among)
+    assert tasks.deepest_penetration(model, data, hands.subtree_bodies(model, "rh_palm"),
+                                     hands.subtree_bodies(model, task.tool_name)) > 0
+
+
 def test_a_coupled_finger_closed_to_its_limit_with_its_tip_on_the_part_squeezes_it():
     """Inspire's fingers are coupled (the distal joint follows the proximal one): on scoop_bowl its four right
     fingers close to about their 1.62 rad limit with only their tips on the spoon's handle, their first links

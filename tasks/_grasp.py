@@ -19,8 +19,8 @@ import mujoco
 import numpy as np
 
 import hands
-from tasks._scene import (HAND_HOME, SUBSTEPS, deepest_penetration, kinematics_and_contacts, part_qpos_adr,
-                          tool_joint_adr, without_gravity)
+from tasks._scene import (HAND_HOME, SUBSTEPS, body_mask, colliding_only, deepest_penetration, kinematics_and_contacts,
+                          part_qpos_adr, tool_joint_adr, without_gravity)
 from tasks._task import FPS
 
 CLOSE_SPEED = 0.02  # rad per frame while closing the fingers onto a part
@@ -154,7 +154,8 @@ def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
 # Backing off onto the surface
 
 def _links_penetration(model, data, hj, q, links, part_bodies):
-    """Deepest penetration (m) of the bodies `links` into the part with the fingers at q (G,)."""
+    """Deepest penetration (m) of the bodies `links` into the part with the fingers at q (G,) (sets of
+    body ids or their body_mask)."""
     hj.set_fingers(data.qpos, q)
     kinematics_and_contacts(model, data)
     return deepest_penetration(model, data, links, part_bodies)
@@ -186,10 +187,12 @@ def back_off(model, data, hj, q, part_bodies, either_way=False):
     Returns the new angles; data is left at them, poses and contacts current."""
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in hj.finger_names]]
     lower, upper = hj.lower[hj.finger], hj.upper[hj.finger]
-    q = q.copy()
+    moved = [hands.subtree_bodies(model, int(b)) for b in joint_body]  # the links each joint moves
+    checked = colliding_only(model, set().union(*moved) | part_bodies)  # only their contacts are checked
+    part_mask, q = body_mask(model, part_bodies), q.copy()
     for k in sorted(range(len(q)), key=lambda k: -hands.tree_level(model, joint_body[k])):
-        links = hands.subtree_bodies(model, int(joint_body[k]))  # the links joint k moves
-        penetration = partial(_links_penetration, model, data, hj, links=links, part_bodies=part_bodies)
+        penetration = partial(_links_penetration, checked, data, hj, links=body_mask(model, moved[k]),
+                              part_bodies=part_mask)
         if either_way:
             q = _turn_onto_surface(q, k, lower[k], upper[k], penetration)
         else:

@@ -192,10 +192,27 @@ def kinematics_and_contacts(model, data):
     mujoco.mj_collision(model, data)
 
 
+def body_mask(model, bodies):
+    """(nbody,) bool: which bodies are in `bodies` (a set of body ids); a loop of penetration checks on
+    the same bodies passes it instead of the set."""
+    mask = np.zeros(model.nbody, bool)
+    mask[list(bodies)] = True
+    return mask
+
+
+def colliding_only(model, bodies):
+    """A copy of model in which only the geoms of `bodies` (a set of body ids) collide, each pair as in
+    model: the same contacts among them, found without the rest of the scene's pairs."""
+    masked = copy.copy(model)   # a full copy (mj_copyModel)
+    off = ~body_mask(model, bodies)[model.geom_bodyid]
+    masked.geom_contype[off], masked.geom_conaffinity[off] = 0, 0
+    return masked
+
+
 def _penetration_per_contact(model, data, hand_bodies, part_bodies):
-    """(ncon,) depth (m, > 0 inside) of each contact between a hand body and a part body, else 0."""
-    hand, part = np.zeros(model.nbody, bool), np.zeros(model.nbody, bool)
-    hand[list(hand_bodies)], part[list(part_bodies)] = True, True
+    """(ncon,) depth (m, > 0 inside) of each contact between a hand body and a part body, else 0
+    (hand_bodies, part_bodies: sets of body ids, or their body_mask)."""
+    hand, part = (b if isinstance(b, np.ndarray) else body_mask(model, b) for b in (hand_bodies, part_bodies))
     geoms = data.contact.geom  # (ncon, 2)
     b1, b2 = model.geom_bodyid[geoms[:, 0]], model.geom_bodyid[geoms[:, 1]]
     return np.where((hand[b1] & part[b2]) | (hand[b2] & part[b1]), -data.contact.dist, 0.0)
