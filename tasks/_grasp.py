@@ -88,7 +88,7 @@ def close_grasp(model, task, side, in_palm, tool_joint=(), start=None, from_fit=
     only flexes (abduction and rotation keep the fit), and backing off may turn a joint either
     way. hold (G,) bool: joints kept at start (a finger placed onto the part, which flexing would
     take off it). Returns the finger angles (G,) and which of them squeeze the part (flexion
-    joints, not held, whose link touched)."""
+    joints, not held, whose link touched, or a coupled joint's)."""
     model = without_gravity(model)
     data = mujoco.MjData(model)
     hj = hands.hand_joints(model, side)
@@ -130,8 +130,8 @@ def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
     its distal link pressing into the part, without its first link touching or stalling)."""
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in hj.finger_names]]
     body_at_qpos = dict(zip(model.jnt_qposadr.tolist(), model.jnt_bodyid.tolist()))
-    follower_links = [{body_at_qpos[f] for f, lead in zip(hj.follower_qpos.tolist(), hj.leader_qpos.tolist()) if lead == adr}
-                      for adr in hj.qpos[hj.finger].tolist()]
+    coupled = list(zip(hj.follower_qpos.tolist(), hj.leader_qpos.tolist()))   # (follower, leader) qpos addresses
+    follower_links = [{body_at_qpos[f] for f, lead in coupled if lead == adr} for adr in hj.qpos[hj.finger].tolist()]
     moving = np.ones(len(ctrl), bool)
     touched = np.zeros(len(ctrl), bool)
     for _ in range(int(CLOSE_SECONDS * FPS)):

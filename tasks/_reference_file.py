@@ -128,14 +128,16 @@ def _check_task(path, data, hand):
         raise ReferenceFileError(f"{path}: {e}") from None
     for key, want in (("tool", task.tool_name), ("object", task.object_name), ("hand", hand)):
         if text[key] != want:
-            raise ReferenceFileError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} needs '{want}'")
+            raise ReferenceFileError(f"{path}: {key} is '{text[key]}', but task {task.name} with hand {hand} "
+                                     f"needs '{want}'")
     return task
 
 
 def _check_arrays(path, data, task):
     """Shapes, dtypes, finite values and non-zero quaternions of every key; returns fps."""
     if data["tool_pose"].ndim != 2 or data["tool_pose"].shape[1] != 7 or len(data["tool_pose"]) < 2:
-        raise ReferenceFileError(f"{path}: key 'tool_pose' has shape {data['tool_pose'].shape}; expected (K, 7) with K >= 2 frames")
+        raise ReferenceFileError(f"{path}: key 'tool_pose' has shape {data['tool_pose'].shape}; "
+                                 f"expected (K, 7) with K >= 2 frames")
     K = len(data["tool_pose"])  # the number of frames, which every other key must match
     sizes = {"K": K, "R": len(task.tool_joints)}
     for key in _schema_keys():
@@ -144,14 +146,14 @@ def _check_arrays(path, data, task):
         if key.endswith("finger_names") or key.endswith("finger_qpos"):  # G is the file's own
             names = data[key.replace("qpos", "names")]
             if names.ndim != 1 or names.dtype.kind != "U":
-                raise ReferenceFileError(f"{path}: key '{key.replace('qpos', 'names')}' must be a list of joint names of shape (G,), "
-                                 f"got {names.dtype} of shape {names.shape}")
+                raise ReferenceFileError(f"{path}: key '{key.replace('qpos', 'names')}' must be a list of joint names "
+                                         f"of shape (G,), got {names.dtype} of shape {names.shape}")
             want = tuple(len(names) if d == "G" else w for d, w in zip(shape, want))
         value = data[key]
         if value.shape != want or (value.dtype.kind not in "fiu" and key not in TEXT_KEYS and not key.endswith("names")):
             raise ReferenceFileError(f"{path}: key '{key}' has shape {value.shape} and dtype {value.dtype}; expected "
-                             f"{'names' if key.endswith('names') else 'numbers'} of shape {want} = {_shape_text(shape)} "
-                             f"(K = {K} frames from tool_pose)")
+                                     f"{'names' if key.endswith('names') else 'numbers'} of shape {want} = "
+                                     f"{_shape_text(shape)} (K = {K} frames from tool_pose)")
         if value.dtype.kind in "fiu" and not np.isfinite(value).all():
             raise ReferenceFileError(f"{path}: key '{key}' contains NaN or infinite values")
     for key, columns in (("rh_wrist_quat", slice(None)), ("lh_wrist_quat", slice(None)),
@@ -182,7 +184,7 @@ def _finger_targets(path, data, hj, side, hand, fps):
         column = q[:, names.index(hj.names[k])]
         if (column < hj.lower[k] - RANGE_SLACK).any() or (column > hj.upper[k] + RANGE_SLACK).any():
             raise ReferenceFileError(f"{path}: {side}_finger_qpos of '{hj.names[k]}' leaves its range "
-                             f"[{hj.lower[k]:.2f}, {hj.upper[k]:.2f}] rad")
+                                     f"[{hj.lower[k]:.2f}, {hj.upper[k]:.2f}] rad")
         targets[hj.ctrl[k]] = column
     return targets
 
