@@ -1658,8 +1658,9 @@ def test_a_finger_out_of_the_fits_reach_is_placed_onto_the_part():
 @pytest.mark.parametrize("hand, name", BENCHMARK_CELLS)
 def test_the_benchmark_hands_hold_their_floors(hand, name):
     """On each hand x task of docs/hands.md's benchmark table, from perturbed frame 0 (16 episodes): the
-    clean reference's replay follows the motion, the demonstration's fails but not at the first check."""
-    f = replay_tool.floors(name, hand, episodes=16)
+    clean reference's replay follows the motion, the demonstration's fails but not at the first check
+    (stepped on 2 threads: the same facts as on 1, sooner)."""
+    f = replay_tool.floors(name, hand, episodes=16, nthread=2)
     assert f["clean"]["success_frame0_perturbed"] >= replay_tool.FLOOR_CLEAN_SR
     assert f["demonstration"]["success_frame0_perturbed"] <= replay_tool.FLOOR_DEMONSTRATION_SR
     assert f["demonstration"]["mean_length_s"] >= replay_tool.FLOOR_DEMONSTRATION_S and f["benchmark"]

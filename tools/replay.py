@@ -125,13 +125,15 @@ def replay_success(task, hand, reference, episodes, seed=1234):
     return float(np.mean(list(success.values())))
 
 
-def floors(task, hand, episodes=16):
+def floors(task, hand, episodes=16, nthread=1):
     """Zero-action replay facts of the clean and the demonstration reference from perturbed frame 0,
-    {recipe: facts}, and whether they make a benchmark; {"error": line} if a reference cannot be built."""
+    {recipe: facts}, and whether they make a benchmark; {"error": line} if a reference cannot be built.
+    nthread: MuJoCo's stepping threads (the same facts with any number)."""
     out = {}
     try:
         for recipe in tasks.RECIPES:
-            env = Env(task, hand, num_envs=episodes, random_start=False, nthread=1, reference=recipe, start_perturbation=True)
+            env = Env(task, hand, num_envs=episodes, random_start=False, nthread=nthread, reference=recipe,
+                      start_perturbation=True)
             out[recipe] = rollout_facts(env, zero_actions(env))
     except tasks.ReferenceBuildError as e:
         return {"error": str(e)}
