@@ -87,20 +87,10 @@ def bench_env(num_envs=64, steps=60, repeats=5, reference=ppo.Args.reference):
     print(f"env_vs_raw_spread: {spread:.3f}")
 
 
-def maniptrans_parameters(e):
-    """ManipTrans as the paper counts it: the residual MLP on the full observation plus two frozen
-    imitators (the same MLP on one hand's own observation, one hand's actions)."""
-    residual = physgraph.count_parameters(physgraph.MLPPolicy(e.flat_dim, e.num_actions))
-    g = e.graph
-    per_hand = sum(g["token_dim"][t] for t in g["token_type"] if g["token_type_names"][t].startswith("rh_"))
-    imitator = physgraph.count_parameters(physgraph.MLPPolicy(per_hand, e.num_actions // 2))
-    return residual + 2 * imitator, residual
-
-
 def bench_params():
     e = envlib.Env("spread_bread", "artimano", num_envs=1)
     n = physgraph.count_parameters(ppo.make_policy("physgraph", e, "paper"))
-    m, residual = maniptrans_parameters(e)
+    m, residual = table.maniptrans_parameters(e)
     print(f"params_physgraph: {n}")
     print(f"params_physgraph_cpu: {physgraph.count_parameters(ppo.make_policy('physgraph', e, 'cpu'))}")
     print(f"params_maniptrans: {m}")

@@ -3251,6 +3251,30 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     assert band["y"] == [0.5, 1.0] and (band["band_low"], band["band_high"]) == ([0.0, 1.0], [1.0, 1.0])
 
 
+
+def test_table_of_several_hands_aggregates_each_hand_alone_and_counts_each_hands_parameters(tmp_path):
+    """Two hands of one task: PhysGraph succeeds on ArtiMANO (SR 1, 1, 1) and fails on Inspire (0, 0, 0), the
+    MLP the other way round. Pooled, each policy's IQM over the 6 values {0, 0, 0, 1, 1, 1} (the middle four's
+    mean) is 50 % and P(physgraph > mlp) = (1 + 0) / 2 = 0.5; per hand 100 % against 0 %, P 1 and 0. The
+    parameter counts are those of the policies ppo.py builds for each hand's scene."""
+    cfg = _table(tmp_path, "--hands", "artimano,inspire", "--policies", "physgraph,mlp", "--seeds", "0,1,2")
+    for hand, policy, sr in [("artimano", "physgraph", 1.0), ("artimano", "mlp", 0.0),
+                             ("inspire", "physgraph", 0.0), ("inspire", "mlp", 1.0)]:
+        for seed in range(3):
+            _fake_finished_run(cfg, table_tool.TableRun("cut_bread", hand, policy, seed), sr, 1.0)
+    table_tool.write_table(cfg)
+    md = (tmp_path / "table" / "table.md").read_text()
+    pooled, artimano, inspire = md.split("## Over all tasks")[1].split("## Parameters")[0].split("alone")
+    assert "| physgraph | 2 | 6 | 50 [" in pooled and "| mlp | 2 | 6 | 50 [" in pooled
+    assert "| physgraph > mlp | 2 | 0.50 [" in pooled
+    assert "| physgraph | 1 | 3 | 100 [" in artimano and "| physgraph > mlp | 1 | 1.00 [" in artimano
+    assert "| mlp | 1 | 3 | 100 [" in inspire and "| physgraph > mlp | 1 | 0.00 [" in inspire
+    for hand in ("artimano", "inspire"):
+        e = envlib.Env("cut_bread", hand, num_envs=1)
+        mlp = pg.count_parameters(ppo.make_policy("mlp", e))
+        graph = pg.count_parameters(ppo.make_policy("physgraph", e, "cpu"))
+        assert f"| {hand} | cut_bread | {graph:,} | {mlp:,} |" in md
+
 # ---- the run report: tools/report.py ----
 
 REPORT_SECTIONS = ("curves", "evaluation", "attention", "rollout")

@@ -11,6 +11,7 @@ OUT/curves_*.svg (per-task bootstrap intervals, IQM and probability of improveme
 """
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -25,6 +26,7 @@ from xml.sax.saxutils import escape as xml_escape
 
 import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco is imported
 
+import physgraph
 import ppo
 import tasks
 from tools import evaluate, stats, sweep
@@ -686,7 +688,7 @@ def table_markdown(cfg, rows, results):
              f"- The finished runs' own provenance (`evaluation.json`): {run_provenance(results)}.", ""]
     if missing:
         lines += [f"Not finished ({len(missing)} of {len(cfg.runs())} runs): {', '.join(missing)}.", ""]
-    lines += (aggregate_markdown(cfg, results) + zero_shot_markdown(cfg, results)
+    lines += (aggregate_markdown(cfg, results) + parameters_markdown(cfg, results) + zero_shot_markdown(cfg, results)
               + (sweep.sweep_markdown(cfg, results) if cfg.sweep else []))
     for task in cfg.tasks:
         for hand in cfg.hands:
@@ -738,9 +740,10 @@ def headline_scores(cfg, results, policy):
 
 def aggregate_markdown(cfg, results):
     """Over all tasks (rliable): per policy the IQM of the headline SR over tasks x seeds with a
-    stratified bootstrap interval, and the probability that PhysGraph beats each baseline. Only the
-    (task, hand) strata on which every policy with a finished run has finished every seed of the
-    table count, so that every policy is aggregated over the same tasks, each with the same weight."""
+    stratified bootstrap interval, and the probability that PhysGraph beats each baseline; with
+    several hands the same again per hand. Only the (task, hand) strata on which every policy with a
+    finished run has finished every seed of the table count, so that every policy is aggregated over
+    the same tasks, each with the same weight."""
     scores = {p: headline_scores(cfg, results, p) for p in cfg.policies}
     scores = {p: s for p, s in scores.items() if s}
     if not scores:
@@ -763,8 +766,17 @@ def aggregate_markdown(cfg, results):
                 if len(cfg.seeds) < 2 else ""), ""]
     if not complete:
         return lines
-    lines += ["| policy | tasks | runs | IQM SR (%) [95 %] |", "|---|---|---|---|"]
-    scores = {p: {t: s[t] for t in complete} for p, s in scores.items()}
+    lines += aggregate_tables(scores, complete)
+    hands = [h for h in cfg.hands if any(t.endswith(f" ({h})") for t in complete)]
+    for hand in hands if len(cfg.hands) > 1 else []:
+        lines += [f"### {hand} alone", ""] + aggregate_tables(scores, [t for t in complete if t.endswith(f" ({hand})")])
+    return lines
+
+
+def aggregate_tables(scores, strata):
+    """The IQM table and the P(PhysGraph > baseline) table over the given complete strata."""
+    scores = {p: {t: s[t] for t in strata} for p, s in scores.items()}
+    lines = ["| policy | tasks | runs | IQM SR (%) [95 %] |", "|---|---|---|---|"]
     for policy, by_task in scores.items():
         lines.append(f"| {policy} | {len(by_task)} | {sum(map(len, by_task.values()))} | "
                      f"{stats.format_interval(*stats.stratified_iqm_interval(by_task))} |")
@@ -772,7 +784,59 @@ def aggregate_markdown(cfg, results):
         lines += ["", "| comparison | tasks | P(X > Y) [95 %] |", "|---|---|---|"]
         for other in [p for p in scores if p != "physgraph"]:
             interval = stats.probability_of_improvement_interval(scores["physgraph"], scores[other])
-            lines.append(f"| physgraph > {other} | {len(complete)} | {stats.format_interval(*interval, digits=2, scale=1)} |")
+            lines.append(f"| physgraph > {other} | {len(strata)} | {stats.format_interval(*interval, digits=2, scale=1)} |")
+    return lines + [""]
+
+
+# Parameters: the paper's 51 % claim, per hand ----------------------------------------------------
+
+PAPER_PARAMETERS = (1_950_792, 3_785_187)   # the paper's PhysGraph and ManipTrans (with its two frozen imitators)
+
+
+def maniptrans_parameters(e):
+    """ManipTrans as the paper counts it: the residual MLP on the full observation plus two frozen
+    imitators (the same MLP on one hand's own observation, one hand's actions). Returns (that count,
+    the residual's own: the `mlp` policy here)."""
+    residual = physgraph.count_parameters(physgraph.MLPPolicy(e.flat_dim, e.num_actions))
+    g = e.graph
+    per_hand = sum(g["token_dim"][t] for t in g["token_type"] if g["token_type_names"][t].startswith("rh_"))
+    imitator = physgraph.count_parameters(physgraph.MLPPolicy(per_hand, e.num_actions // 2))
+    return residual + 2 * imitator, residual
+
+
+@functools.lru_cache(maxsize=None)
+def parameter_counts(task, hand, tokens, preset):
+    """(PhysGraph at `preset`, PhysGraph at the paper's preset, the MLP, ManipTrans as the paper counts
+    it) for one task's scene with one hand: the policies ppo.py builds for it (a 1-env Env, about 2 s)."""
+    e = envlib.Env(task, hand, num_envs=1, tokens=tokens)
+    graph_policy = {p: physgraph.count_parameters(ppo.make_policy("physgraph", e, p)) for p in (preset, "paper")}
+    maniptrans, mlp = maniptrans_parameters(e)
+    return graph_policy[preset], graph_policy["paper"], mlp, maniptrans
+
+
+def parameters_markdown(cfg, results):
+    """Per hand of the finished runs (counted on its first task here): the parameters of PhysGraph
+    and the MLP, and PhysGraph's share of ManipTrans at the paper's preset, the paper's 51 %."""
+    presets = {r.policy: results[r]["evaluation"].get("preset", ppo.Args.preset) for r in results}
+    preset = presets.get("physgraph", presets.get("nobias", ppo.Args.preset))
+    first = {}
+    for task in cfg.tasks:
+        for hand in cfg.hands:
+            if any((r.task, r.hand) == (task, hand) for r in results):
+                first.setdefault(hand, task)
+    if not first:
+        return []
+    ours, theirs = PAPER_PARAMETERS
+    lines = ["## Parameters", "",
+             f"Learnable scalars of the policies as ppo.py builds them for each hand (`{cfg.tokens}` tokens), counted on "
+             "the hand's first task here. ManipTrans as the paper counts it: the residual MLP (the `mlp` policy) plus two "
+             f"frozen imitators on one hand's own observation. The paper: {ours:,} against {theirs:,} ({ours / theirs:.1%}).", "",
+             f"| hand | task | PhysGraph (`{preset}` preset, the runs') | MLP | PhysGraph (`paper` preset) | "
+             "ManipTrans as the paper counts it | paper preset / ManipTrans |", "|---|---|---|---|---|---|---|"]
+    for hand, task in first.items():
+        runs_preset, paper_preset, mlp, maniptrans = parameter_counts(task, hand, cfg.tokens, preset)
+        lines.append(f"| {hand} | {task} | {runs_preset:,} | {mlp:,} | {paper_preset:,} | {maniptrans:,} | "
+                     f"{paper_preset / maniptrans:.1%} |")
     return lines + [""]
 
 
