@@ -125,9 +125,10 @@ def _pinned_step(model, data, pin):
 
 def _close_fingers(model, data, hj, pin, ctrl, target, part_bodies):
     """Drive the finger commands ctrl (G,) towards target at CLOSE_SPEED; joint k stops when its
-    own link touches the part, or when it stalls behind its command. Returns which stopped so, or
-    end with a link of a joint coupled to them on the part (a coupled finger may close to its limit,
-    its distal link pressing into the part, without its first link touching or stalling)."""
+    own link touches the part, or when it stalls behind its command. Returns (G,) which joints squeeze
+    the part: those that stopped so, and those whose closing ends with a link of a joint coupled to
+    them on the part (a coupled finger may close to its limit, its distal link pressing into the part,
+    without its first link touching or stalling)."""
     joint_body = model.jnt_bodyid[[model.joint(n).id for n in hj.finger_names]]
     body_at_qpos = dict(zip(model.jnt_qposadr.tolist(), model.jnt_bodyid.tolist()))
     coupled = list(zip(hj.follower_qpos.tolist(), hj.leader_qpos.tolist()))   # (follower, leader) qpos addresses
