@@ -96,6 +96,12 @@ def bench_params():
     print(f"params_maniptrans: {m}")
     print(f"params_maniptrans_residual: {residual}")
     print(f"params_ratio: {n / m:.3f}")
+    for hand in envlib.HANDS[1:]:   # the paper's 51 % claim per robot hand, on Table II's cut_bread
+        e = envlib.Env("cut_bread", hand, num_envs=1)
+        n, (m, _) = physgraph.count_parameters(ppo.make_policy("physgraph", e, "paper")), table.maniptrans_parameters(e)
+        print(f"params_physgraph_{hand}: {n}")
+        print(f"params_maniptrans_{hand}: {m}")
+        print(f"params_ratio_{hand}: {n / m:.3f}")
 
 
 def _samples_per_s(policy, obs, repeats, train=True):

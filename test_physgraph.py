@@ -3271,7 +3271,8 @@ def test_table_of_several_hands_aggregates_each_hand_alone_and_counts_each_hands
     assert "| mlp | 1 | 3 | 100 [" in inspire and "| physgraph > mlp | 1 | 0.00 [" in inspire
     for hand in ("artimano", "inspire"):
         e = envlib.Env("cut_bread", hand, num_envs=1)
-        mlp = pg.count_parameters(ppo.make_policy("mlp", e))
+        with torch.device("meta"):   # shapes only: an orthogonal init of the MLP's layers takes seconds
+            mlp = pg.count_parameters(ppo.make_policy("mlp", e))
         graph = pg.count_parameters(ppo.make_policy("physgraph", e, "cpu"))
         assert f"| {hand} | cut_bread | {graph:,} | {mlp:,} |" in md
 

@@ -29,6 +29,7 @@ import env as envlib  # first: it chooses mujoco's OpenGL backend before mujoco 
 import physgraph
 import ppo
 import tasks
+import torch
 from tools import evaluate, stats, sweep
 from tools.draw import CHART_PALETTE, FLOOR_COLOR, svg_line_chart, svg_panels
 
@@ -796,27 +797,28 @@ PAPER_PARAMETERS = (1_950_792, 3_785_187)   # the paper's PhysGraph and ManipTra
 def maniptrans_parameters(e):
     """ManipTrans as the paper counts it: the residual MLP on the full observation plus two frozen
     imitators (the same MLP on one hand's own observation, one hand's actions). Returns (that count,
-    the residual's own: the `mlp` policy here)."""
-    residual = physgraph.count_parameters(physgraph.MLPPolicy(e.flat_dim, e.num_actions))
+    the residual's own: the `mlp` policy here). Built on the meta device: shapes only, no weights to
+    initialise (an orthogonal init of these layers takes seconds)."""
     g = e.graph
     per_hand = sum(g["token_dim"][t] for t in g["token_type"] if g["token_type_names"][t].startswith("rh_"))
-    imitator = physgraph.count_parameters(physgraph.MLPPolicy(per_hand, e.num_actions // 2))
+    with torch.device("meta"):
+        residual = physgraph.count_parameters(physgraph.MLPPolicy(e.flat_dim, e.num_actions))
+        imitator = physgraph.count_parameters(physgraph.MLPPolicy(per_hand, e.num_actions // 2))
     return residual + 2 * imitator, residual
 
 
 @functools.lru_cache(maxsize=None)
 def parameter_counts(task, hand, tokens, preset):
-    """(PhysGraph at `preset`, PhysGraph at the paper's preset, the MLP, ManipTrans as the paper counts
-    it) for one task's scene with one hand: the policies ppo.py builds for it (a 1-env Env, about 2 s)."""
+    """(PhysGraph at `preset`, the MLP, ManipTrans as the paper counts it) for one task's scene with one
+    hand: the policies ppo.py builds for it."""
     e = envlib.Env(task, hand, num_envs=1, tokens=tokens)
-    graph_policy = {p: physgraph.count_parameters(ppo.make_policy("physgraph", e, p)) for p in (preset, "paper")}
     maniptrans, mlp = maniptrans_parameters(e)
-    return graph_policy[preset], graph_policy["paper"], mlp, maniptrans
+    return physgraph.count_parameters(ppo.make_policy("physgraph", e, preset)), mlp, maniptrans
 
 
 def parameters_markdown(cfg, results):
     """Per hand of the finished runs (counted on its first task here): the parameters of PhysGraph
-    and the MLP, and PhysGraph's share of ManipTrans at the paper's preset, the paper's 51 %."""
+    and the MLP as trained, and ManipTrans as the paper counts it."""
     presets = {r.policy: results[r]["evaluation"].get("preset", ppo.Args.preset) for r in results}
     preset = presets.get("physgraph", presets.get("nobias", ppo.Args.preset))
     first = {}
@@ -830,13 +832,13 @@ def parameters_markdown(cfg, results):
     lines = ["## Parameters", "",
              f"Learnable scalars of the policies as ppo.py builds them for each hand (`{cfg.tokens}` tokens), counted on "
              "the hand's first task here. ManipTrans as the paper counts it: the residual MLP (the `mlp` policy) plus two "
-             f"frozen imitators on one hand's own observation. The paper: {ours:,} against {theirs:,} ({ours / theirs:.1%}).", "",
-             f"| hand | task | PhysGraph (`{preset}` preset, the runs') | MLP | PhysGraph (`paper` preset) | "
-             "ManipTrans as the paper counts it | paper preset / ManipTrans |", "|---|---|---|---|---|---|---|"]
+             f"frozen imitators on one hand's own observation. The paper: {ours:,} against {theirs:,} ({ours / theirs:.1%}), "
+             "PhysGraph at its own size, which is `--preset paper` here (`python bench.py params` prints that count per hand).", "",
+             f"| hand | task | PhysGraph (`{preset}` preset, the runs') | MLP | PhysGraph / MLP | ManipTrans as the paper counts it |",
+             "|---|---|---|---|---|---|"]
     for hand, task in first.items():
-        runs_preset, paper_preset, mlp, maniptrans = parameter_counts(task, hand, cfg.tokens, preset)
-        lines.append(f"| {hand} | {task} | {runs_preset:,} | {mlp:,} | {paper_preset:,} | {maniptrans:,} | "
-                     f"{paper_preset / maniptrans:.1%} |")
+        graph_policy, mlp, maniptrans = parameter_counts(task, hand, cfg.tokens, preset)
+        lines.append(f"| {hand} | {task} | {graph_policy:,} | {mlp:,} | {graph_policy / mlp:.1%} | {maniptrans:,} |")
     return lines + [""]
 
 
