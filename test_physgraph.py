@@ -3233,7 +3233,7 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     table_tool.write_table(cfg)
     md = (tmp_path / "table" / "table.md").read_text()
     assert "| physgraph | 2 | 6 | 100 [" in md and "| mlp | 2 | 6 | 50 [" in md
-    assert "| physgraph > mlp | 2 | 0.67 [" in md
+    assert "| physgraph > mlp | 2 | 0.67 [" in md and "alone" not in md   # one hand: no per-hand aggregate
     assert "count: cut_bread (artimano), spread_bread (artimano). Left out until complete: scoop_bowl (artimano): 1 of 6 runs; pour_mug (artimano): 0 of 6 runs." in md
     with open(tmp_path / "table" / "table.csv") as f:
         rows = {(r["task"], r["row"]): r for r in csv.DictReader(f)}
@@ -3251,7 +3251,6 @@ def test_table_reports_intervals_iqm_probability_of_improvement_and_curve_auc(tm
     assert band["y"] == [0.5, 1.0] and (band["band_low"], band["band_high"]) == ([0.0, 1.0], [1.0, 1.0])
 
 
-
 def test_table_of_several_hands_aggregates_each_hand_alone_and_counts_each_hands_parameters(tmp_path):
     """Two hands of one task: PhysGraph succeeds on ArtiMANO (SR 1, 1, 1) and fails on Inspire (0, 0, 0), the
     MLP the other way round. Pooled, each policy's IQM over the 6 values {0, 0, 0, 1, 1, 1} (the middle four's
@@ -3267,8 +3266,9 @@ def test_table_of_several_hands_aggregates_each_hand_alone_and_counts_each_hands
     pooled, artimano, inspire = md.split("## Over all tasks")[1].split("## Parameters")[0].split("alone")
     assert "| physgraph | 2 | 6 | 50 [" in pooled and "| mlp | 2 | 6 | 50 [" in pooled
     assert "| physgraph > mlp | 2 | 0.50 [" in pooled
-    assert "| physgraph | 1 | 3 | 100 [" in artimano and "| physgraph > mlp | 1 | 1.00 [" in artimano
-    assert "| mlp | 1 | 3 | 100 [" in inspire and "| physgraph > mlp | 1 | 0.00 [" in inspire
+    assert "| physgraph | 1 | 3 | 100 [" in artimano and "| mlp | 1 | 3 | 0 [" in artimano
+    assert "| mlp | 1 | 3 | 100 [" in inspire and "| physgraph | 1 | 3 | 0 [" in inspire
+    assert "| physgraph > mlp | 1 | 1.00 [" in artimano and "| physgraph > mlp | 1 | 0.00 [" in inspire
     for hand in ("artimano", "inspire"):
         e = envlib.Env("cut_bread", hand, num_envs=1)
         with torch.device("meta"):   # shapes only: an orthogonal init of the MLP's layers takes seconds

@@ -769,7 +769,7 @@ def aggregate_markdown(cfg, results):
         return lines
     lines += aggregate_tables(scores, complete)
     hands = [h for h in cfg.hands if any(t.endswith(f" ({h})") for t in complete)]
-    for hand in hands if len(cfg.hands) > 1 else []:
+    for hand in hands if len(hands) > 1 else []:
         lines += [f"### {hand} alone", ""] + aggregate_tables(scores, [t for t in complete if t.endswith(f" ({hand})")])
     return lines
 
@@ -807,28 +807,32 @@ def maniptrans_parameters(e):
     return residual + 2 * imitator, residual
 
 
+def parameter_counts(cfg, task, hand):
+    """(PhysGraph, the MLP, ManipTrans as the paper counts it) for one task's scene with one hand: the
+    policies ppo.py builds for the table's runs (its preset, layers and other flags after `--`)."""
+    args = cfg.run_args(TableRun(task, hand, "physgraph", cfg.seeds[0]))
+    return _parameter_counts(task, hand, args.reference, args.tokens, tuple(sorted(ppo.policy_options(args).items())))
+
+
 @functools.lru_cache(maxsize=None)
-def parameter_counts(task, hand, tokens, preset):
-    """(PhysGraph at `preset`, the MLP, ManipTrans as the paper counts it) for one task's scene with one
-    hand: the policies ppo.py builds for it."""
-    e = envlib.Env(task, hand, num_envs=1, tokens=tokens)
+def _parameter_counts(task, hand, reference, tokens, options):
+    e = envlib.Env(task, hand, num_envs=1, reference=reference, tokens=tokens)
     maniptrans, mlp = maniptrans_parameters(e)
-    return physgraph.count_parameters(ppo.make_policy("physgraph", e, preset)), mlp, maniptrans
+    return physgraph.count_parameters(ppo.make_policy("physgraph", e, **dict(options))), mlp, maniptrans
 
 
 def parameters_markdown(cfg, results):
     """Per hand of the finished runs (counted on its first task here): the parameters of PhysGraph
     and the MLP as trained, and ManipTrans as the paper counts it."""
-    presets = {r.policy: results[r]["evaluation"].get("preset", ppo.Args.preset) for r in results}
-    preset = presets.get("physgraph", presets.get("nobias", ppo.Args.preset))
     first = {}
-    for task in cfg.tasks:
-        for hand in cfg.hands:
+    for hand in cfg.hands:
+        for task in cfg.tasks:
             if any((r.task, r.hand) == (task, hand) for r in results):
                 first.setdefault(hand, task)
     if not first:
         return []
     ours, theirs = PAPER_PARAMETERS
+    preset = cfg.run_args(TableRun(cfg.tasks[0], cfg.hands[0], "physgraph", cfg.seeds[0])).preset
     lines = ["## Parameters", "",
              f"Learnable scalars of the policies as ppo.py builds them for each hand (`{cfg.tokens}` tokens), counted on "
              "the hand's first task here. ManipTrans as the paper counts it: the residual MLP (the `mlp` policy) plus two "
@@ -837,7 +841,7 @@ def parameters_markdown(cfg, results):
              f"| hand | task | PhysGraph (`{preset}` preset, the runs') | MLP | PhysGraph / MLP | ManipTrans as the paper counts it |",
              "|---|---|---|---|---|---|"]
     for hand, task in first.items():
-        graph_policy, mlp, maniptrans = parameter_counts(task, hand, cfg.tokens, preset)
+        graph_policy, mlp, maniptrans = parameter_counts(cfg, task, hand)
         lines.append(f"| {hand} | {task} | {graph_policy:,} | {mlp:,} | {graph_policy / mlp:.1%} | {maniptrans:,} |")
     return lines + [""]
 
