@@ -789,7 +789,7 @@ def aggregate_tables(scores, strata):
     return lines + [""]
 
 
-# Parameters: the paper's 51 % claim, per hand ----------------------------------------------------
+# Parameters per hand, beside the paper's counts ---------------------------------------------
 
 PAPER_PARAMETERS = (1_950_792, 3_785_187)   # the paper's PhysGraph and ManipTrans (with its two frozen imitators)
 
