@@ -953,7 +953,12 @@ def main(argv):
     """`bench.py table ...`: exit code 0 all runs finished, 1 some failed, 2 bad flags, 130 interrupted."""
     try:
         cfg = parse_table_args(argv)
-        return run_table(cfg)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)   # its own evaluations (zero-shot, sweep) beside --jobs runs of 1 thread each:
+        try:                       # with 2 threads on 2 shared cores they took 6-9 times as long
+            return run_table(cfg)
+        finally:
+            torch.set_num_threads(threads)
     except ppo.UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
