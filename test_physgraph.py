@@ -3030,7 +3030,9 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
             assert 0.0 <= got["clip_share"] <= 1.0 and got["episodes"] == 2
     assert "## Zero-shot sweep (`bench.py table --zero-shot --sweep`)" in md and "| cut_bread@tool_scale=0.8 | " in md
     assert "| cut_bread | artimano | nobias | " in md                      # the robustness table
-    ET.parse(tmp_path / "table" / "sweep_cut_bread_artimano.svg")
+    figure = ET.parse(tmp_path / "table" / "sweep_cut_bread_artimano.svg")
+    legend = {t.text for t in figure.iter(f"{SVG}text")}
+    assert {"nobias (1 seed)", "mlp (1 seed)", "zero-action replay"} <= legend
 
 
 def test_sweep_axes_robustness_and_left_out_variants():

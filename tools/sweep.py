@@ -256,11 +256,12 @@ def write_sweep_figures(cfg, results):
             for p in (q for q in cfg.policies if q in found):
                 rows = [(x, stats.mean_interval([r["success"] for r in found[p][v].values()])) for x, v in points
                         if found[p].get(v)]
-                series.append({"label": f"{p} ({len(found[p].get(BASE, []))} seeds)",
+                n = len(found[p].get(BASE, []))
+                series.append({"label": f"{p} ({n} seed{'s' if n != 1 else ''})",
                                "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
                                "x": [x for x, _ in rows], "y": [s[0] for _, s in rows],
                                "band_low": [s[1] for _, s in rows], "band_high": [s[2] for _, s in rows]})
-            series.append({"label": "replay floor", "color": FLOOR_COLOR, "dashed": True,
+            series.append({"label": "zero-action replay", "color": FLOOR_COLOR, "dashed": True,
                            "x": [x for x, _ in points], "y": [floors[v][cfg.reference] for _, v in points]})
             charts.append(svg_line_chart(f"{task} ({hand}): {axis}", "scale", "SR from perturbed frame 0",
                                          series, *SWEEP_CHART, y_range=(0.0, 1.0)))
