@@ -2662,8 +2662,13 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
         assert report[who]["E_t_cm"] == pytest.approx(m["E_t"], rel=1e-6)
         assert 0 < report[who]["mean_length_s"] <= env.num_frames / tasks.FPS
         assert sum(report[who]["failure_causes"].values()) >= round(4 * (1 - m["success"]))
+    clip = evaltool.ClipShare(policy, env)                 # the inputs at the clip, over the same first episodes
+    evaltool.evaluate(policy, saved, 4, random_start=False, observe=clip)
+    assert report["policy"]["inputs_at_clip"] == pytest.approx(clip.share())
+    assert report["policy"]["most_at_clip"] == clip.most() and "inputs_at_clip" not in report["replay"]
     assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
-    assert "success_frame0_perturbed" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "success_frame0_perturbed" in out and "most_at_clip" in out
     zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
     _, scoop_args, _ = evaltool.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
     scoop = evaltool.evaluate(evaltool.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)
@@ -3051,20 +3056,28 @@ def test_sweep_axes_robustness_and_left_out_variants():
                               "to sweep on the bowl's floor (7.9 cm across at the foot)"}
 
 
-def test_clip_share_counts_normalised_inputs_at_the_clip_but_not_padding_or_fixed_features():
+def test_clip_share_counts_normalised_inputs_at_the_clip_but_not_padding_or_fixed_features_and_names_them():
     torch.manual_seed(0)
     mlp = pg.MLPPolicy(4, A, fixed=torch.tensor([False, False, False, True]))
     mlp.flat_norm.mean.zero_()                                                     # var 1: the input is z
-    share = sweep_tool.ClipShare(mlp, None)                        # the flat vector holds real features only
+    share = evaltool.ClipShare(mlp, None)                        # the flat vector holds real features only
     share({"flat": torch.tensor([[9.0, 0.0, -5.0, 100.0], [1.0, 2.0, 3.0, 100.0]])}, np.array([True, True]))
     share({"flat": torch.tensor([[9.0, 9.0, 9.0, 9.0]])}, np.array([False]))         # ended: not counted
     assert (share.at_clip, share.seen) == (2, 6)                   # 9 and -5 of 3 normalised features x 2 envs
     e = envlib.Env("spread_bread", num_envs=1, tokens="shape")     # tokens padded per type; shape codes fixed
-    share = sweep_tool.ClipShare(ppo.make_policy("physgraph", e), e)
+    share = evaltool.ClipShare(ppo.make_policy("physgraph", e), e)
     T_env, F_env = len(e.graph["token_type"]), max(e.graph["token_dim"])
     share({"tokens": torch.full((1, T_env, F_env), 50.0)}, np.array([True]))   # beyond a token's dim: padding
     normalised = int((~torch.as_tensor(e.flat_fixed)).sum())       # the env's real features, but the fixed ones
     assert share.at_clip == share.seen == normalised < len(e.flat_index) < T_env * F_env and share.share() == 1.0
+    # named by the env's layouts: the one feature pushed past the clip, and only it
+    policy = ppo.make_policy("physgraph", e)
+    policy.token_norm.mean.zero_()
+    share = evaltool.ClipShare(policy, e)
+    tokens = torch.zeros(2, T_env, F_env)
+    tokens[0, e.part_token[0], e.part_slices["pos_in_right_wrist"]] = 50.0    # the tool's grasp offset, env 0
+    share({"tokens": tokens})                                                  # no running mask: every env
+    assert share.most() == {"tool.pos_in_right_wrist": 0.5} and share.at_clip == 3
 
 
 # ---- tools/stats.py: rliable-style few-seed statistics (IQM, stratified bootstrap, improvement) ----

@@ -12,6 +12,7 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import os
 import sys
 
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+import physgraph
 import ppo
 import tasks
 
@@ -67,6 +69,69 @@ def load_for_eval(path, args, explicit=()):
     policy = ppo.make_policy(saved.policy, env, **ppo.policy_options(saved))
     policy.load_state_dict(ckpt["policy"])
     return policy.to(torch.device(args.device)).eval(), saved, env
+
+
+def feature_names(env):
+    """(T * F,) the name of each padded token slot, 'token_type.feature' by the env's named layouts
+    ('' for a token's padding)."""
+    g = env.graph
+    names = np.full((len(g["token_type"]), env.token_dim), "", dtype=object)   # (T, F)
+    for t, k in enumerate(g["token_type"]):
+        kind = g["token_type_names"][k]
+        layout = (env.state_slices if kind.endswith("state") else env.link_slices if kind.endswith("link")
+                  else env.part_slices)
+        for field, columns in layout.items():
+            names[t, columns] = f"{kind}.{field}"
+    return names.reshape(-1)
+
+
+class ClipShare:
+    """observe(obs, running) for evaluate(): counts the policy's normalised inputs at the running
+    normaliser's clip (+-NORM_CLIP), over the features it normalises (not the fixed-scale ones, not a
+    token's padding) of the envs still in their first episode (all envs if running is None), per feature.
+    A feature nearly constant in training (a grasp offset, a part's size) saturates there on a new part:
+    a failure of the input, not the physics. `most()` names the features most often at the clip."""
+
+    def __init__(self, policy, env):
+        tokens = hasattr(policy, "token_norm")
+        if tokens:
+            self.norm, self.key = policy.token_norm, "tokens"
+            real = torch.zeros(self.norm.fixed.numel(), dtype=torch.bool)
+            real[torch.as_tensor(env.flat_index)] = True                                # the env's real features
+            real = real.view_as(self.norm.fixed)                                         # (T, F)
+        else:
+            self.norm, self.key = policy.flat_norm, "flat"
+            real = torch.ones_like(self.norm.fixed)                                      # (D,): flat holds only those
+        self.scaled = real & ~self.norm.fixed
+        slots = feature_names(env) if env is not None else None                          # (T * F,)
+        self.names = None if slots is None else slots.reshape(real.shape) if tokens else slots[env.flat_index]
+        self.clipped, self.rows = torch.zeros(self.scaled.shape), 0                      # per feature; samples
+
+    def __call__(self, obs, running=None):
+        x = obs[self.key] if running is None else obs[self.key][torch.as_tensor(running)]   # (b, T, F) or (b, D)
+        self.clipped += ((self.norm(x).abs() >= physgraph.NORM_CLIP) & self.scaled).sum(0)
+        self.rows += x.shape[0]
+
+    @property
+    def at_clip(self):
+        return int(self.clipped.sum())
+
+    @property
+    def seen(self):
+        return int(self.scaled.sum()) * self.rows
+
+    def share(self):
+        return self.at_clip / self.seen if self.seen else math.nan
+
+    def most(self, n=3):
+        """The n named features most often at the clip: {name: share of its normalised inputs there}."""
+        counts = {}
+        for name, c, scaled in zip(self.names.reshape(-1), self.clipped.reshape(-1).tolist(), self.scaled.reshape(-1).tolist()):
+            if scaled:
+                at, seen = counts.get(name, (0, 0))
+                counts[name] = (at + c, seen + self.rows)
+        ranked = sorted(((at / seen, name) for name, (at, seen) in counts.items() if seen and at), reverse=True)
+        return {name: share for share, name in ranked[:n]}
 
 
 @torch.no_grad()

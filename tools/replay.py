@@ -33,9 +33,10 @@ FLOOR_DEMONSTRATION_S = 0.3  # the demonstration replay's mean episode at least 
 
 
 @torch.no_grad()
-def rollout_facts(env, act):
+def rollout_facts(env, act, observe=None):
     """First episode of each env from env.reset(), actions act(obs) -> (B, A): success, length,
-    tool error, tool-object contact and the failure causes of the episodes that ended early."""
+    tool error, tool-object contact and the failure causes of the episodes that ended early.
+    observe(obs, alive), if given, sees each observation acted on and which envs are in their first episode."""
     K, B = env.num_frames, env.num_envs
     tool, obj = env.num_links, env.num_links + 1
     touching = np.zeros((K, B), bool)  # tool-object contact per step, until the first reset
@@ -44,6 +45,8 @@ def rollout_facts(env, act):
     length, causes = np.full(B, K - 1), {}
     obs = env.reset()
     for k in range(1, K):
+        if observe is not None:
+            observe(obs, alive)
         obs, _, terminated, truncated, info = env.step(act(obs))
         final = info.get("final_obs", obs)  # the state before finished envs were reset
         touching[k] = final["contact"][:, tool, obj].numpy() & alive
@@ -102,14 +105,20 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
 def checkpoint_report(path, episodes=64, seed=1234, task="", variant=""):
     """A checkpoint's policy (mean actions) and the zero-action replay, each from the same perturbed
     frame-0 starts (the env seed of tools.evaluate), on its own task or on `task` (zero-shot, as
-    `ppo.py --eval CKPT --task T`), or on a variant of it; returns {"policy": facts, "replay": facts}."""
+    `ppo.py --eval CKPT --task T`), or on a variant of it; returns {"policy": facts, "replay": facts}.
+    The policy's facts also say which of its normalised inputs sit at the normaliser's clip (the input,
+    not the physics, failing on a new part or capture)."""
     cli = ppo.Args(eval=path, threads=1, task=task or ppo.Args.task, variant=variant)
     policy, args, _ = evaluate.load_for_eval(path, cli, explicit=("task",) if task else ())
     out = {}
     for who in ("policy", "replay"):
         env = ppo.open_env(args, num_envs=episodes, seed=seed, random_start=False, start_perturbation=True)
-        act = (lambda obs: policy(obs)[0].clamp(-1, 1)) if who == "policy" else zero_actions(env)
-        out[who] = rollout_facts(env, act)
+        if who == "policy":
+            clip = evaluate.ClipShare(policy, env)
+            out[who] = rollout_facts(env, lambda obs: policy(obs)[0].clamp(-1, 1), observe=clip)
+            out[who].update(inputs_at_clip=clip.share(), most_at_clip=clip.most())
+        else:
+            out[who] = rollout_facts(env, zero_actions(env))
     return out
 
 
@@ -205,7 +214,7 @@ def main(argv=None):
         if cli.checkpoint:
             report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=variant)
             for key in report["policy"]:
-                print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'][key]}")
+                print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'].get(key, '-')}")
             return
         task = tasks.get(cli.task, variant) if variant else cli.task
         for key, value in replay_report(task, cli.hand, cli.reference, cli.episodes).items():

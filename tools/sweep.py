@@ -24,7 +24,6 @@ import time
 import numpy as np
 import torch
 
-import physgraph
 import ppo
 import tasks
 from tools import evaluate, stats
@@ -87,34 +86,6 @@ def variant_floors(cfg, task, hand):
     return floors
 
 
-class ClipShare:
-    """observe(obs, running) for evaluate.evaluate: counts the policy's normalised inputs at the running
-    normaliser's clip (+-NORM_CLIP), over the features it normalises (not the fixed-scale ones, not a
-    token's padding) of the envs still in their first episode. A feature nearly constant in training
-    (a grasp offset, a part's size) saturates there on a new part: a failure of the input, not the physics."""
-
-    def __init__(self, policy, env):
-        if hasattr(policy, "token_norm"):
-            self.norm, self.key = policy.token_norm, "tokens"
-            real = torch.zeros(self.norm.fixed.numel(), dtype=torch.bool)
-            real[torch.as_tensor(env.flat_index)] = True                                # the env's real features
-            real = real.view_as(self.norm.fixed)                                         # (T, F)
-        else:
-            self.norm, self.key = policy.flat_norm, "flat"
-            real = torch.ones_like(self.norm.fixed)                                      # (D,): flat holds only those
-        self.scaled = real & ~self.norm.fixed
-        self.at_clip, self.seen = 0, 0
-
-    def __call__(self, obs, running):
-        x = obs[self.key][torch.as_tensor(running)]                  # (b, T, F) or (b, D)
-        clipped = (self.norm(x).abs() >= physgraph.NORM_CLIP) & self.scaled
-        self.at_clip += int(clipped.sum())
-        self.seen += int(self.scaled.sum()) * x.shape[0]
-
-    def share(self):
-        return self.at_clip / self.seen if self.seen else math.nan
-
-
 def evaluate_sweep(cfg, results):
     """Every finished run on every variant of its task's sweep that is in, into RUN/sweep_<variant>.json
     (the task itself: sweep_task.json); files with the table's episodes are kept."""
@@ -132,7 +103,7 @@ def evaluate_sweep(cfg, results):
                                            eval_episodes=cfg.eval_episodes)
                 with contextlib.redirect_stdout(io.StringIO()):   # its "variant: ..." line, once per variant
                     policy, saved, env = evaluate.load_for_eval(checkpoint, want, {"task"})
-                clip = ClipShare(policy, env)
+                clip = evaluate.ClipShare(policy, env)
                 m = evaluate.evaluate(policy, saved, cfg.eval_episodes, random_start=False, observe=clip)
                 record = {"task": task, "variant": variant, "hand": hand, "policy": run.policy, "seed": run.seed,
                           "episodes": cfg.eval_episodes, "success": m["success"], "E_t": m["E_t"],
