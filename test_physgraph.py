@@ -2668,7 +2668,7 @@ def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     assert report["policy"]["most_at_clip"] == clip.most() and "inputs_at_clip" not in report["replay"]
     assert replay_tool.main(["--checkpoint", path, "--episodes", "2"]) is None
     out = capsys.readouterr().out
-    assert "success_frame0_perturbed" in out and "most_at_clip" in out
+    assert "success_frame0_perturbed" in out and re.search(r"inputs_at_clip +policy [0-9.]+ %  \|  replay -", out)
     zero_shot = replay_tool.checkpoint_report(path, episodes=2, task="scoop_bowl")  # a spread_bread policy
     _, scoop_args, _ = evaltool.load_for_eval(path, ppo.Args(eval=path, task="scoop_bowl"), ("task",))
     scoop = evaltool.evaluate(evaltool.ReplayPolicy(policy.log_std), scoop_args, 2, random_start=False)

@@ -213,8 +213,11 @@ def main(argv=None):
             return
         if cli.checkpoint:
             report = checkpoint_report(cli.checkpoint, cli.episodes, task=cli.task, variant=variant)
+            shown = {"inputs_at_clip": lambda v: f"{v * 100:.2f} %",   # shares as percentages, named
+                     "most_at_clip": lambda v: ", ".join(f"{k} {x * 100:.1f} %" for k, x in v.items()) or "none"}
             for key in report["policy"]:
-                print(f"{key:32s} policy {report['policy'][key]}  |  replay {report['replay'].get(key, '-')}")
+                value = shown.get(key, lambda v: v)(report["policy"][key])
+                print(f"{key:32s} policy {value}  |  replay {report['replay'].get(key, '-')}")
             return
         task = tasks.get(cli.task, variant) if variant else cli.task
         for key, value in replay_report(task, cli.hand, cli.reference, cli.episodes).items():
