@@ -3050,6 +3050,8 @@ def test_sweep_axes_robustness_and_left_out_variants():
     # SR 0.5 at 0.8 and 1.25 (log 0.8 = -log 1.25), 1 at 1.0: trapezoids 1.5 x log 1.25 over 2 log 1.25
     assert sweep_tool.robustness([(0.8, 0.5), (1.0, 1.0), (1.25, 0.5)]) == pytest.approx(0.75)
     assert sweep_tool.robustness([(0.8, 0.4), (1.0, 0.4), (1.25, 0.4)]) == pytest.approx(1.0)
+    assert sweep_tool.robustness([(0.8, 0.4), (1.0, 0.4), (1.25, 0.4)], relative=False) == pytest.approx(0.4)
+    assert sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)], relative=False) == pytest.approx(0.25)   # no home needed
     assert math.isnan(sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)]))   # nothing at home: no number
     f = sweep_tool.floor_of("scoop_bowl", "object_scale=0.7", "artimano", "demonstration", 2)
     assert f == {"left_out": "not built: scoop_bowl@object_scale=0.7: the spoon's bowl (6.0 cm long) leaves no room "

@@ -139,22 +139,22 @@ def swept(cfg, results):
                     yield task, hand, found, json.load(f)["variants"]
 
 
-def robustness(points):
+def robustness(points, relative=True):
     """points [(scale, SR)] along one axis, the task itself (1.0) among them: the area under SR against
     log(scale), over the log range, relative to the SR at 1.0 (1: as good everywhere as at home; NaN
-    where the SR at 1.0 is 0)."""
+    where the SR at 1.0 is 0); with relative=False the area alone (the mean SR over the log range)."""
     x, y = np.log([p[0] for p in points]), np.array([p[1] for p in points])
-    home = dict(points).get(1.0, 0.0)
+    home = dict(points).get(1.0, 0.0) if relative else 1.0
     return float(np.trapezoid(y, x) / (x[-1] - x[0]) / home) if home > 0 and len(points) > 1 else math.nan
 
 
-def seed_robustness(per_variant, axes, floors):
+def seed_robustness(per_variant, axes, floors, relative=True):
     """{seed: robustness averaged over the scale axes}, on the variants that are in and that the seed was
-    evaluated on; NaN for a seed whose SR at 1.0 is 0."""
+    evaluated on; NaN for a seed whose SR at 1.0 is 0 (relative=False: the mean SR over the scales)."""
     out = {}
     for seed in per_variant.get(BASE, {}):
         values = [robustness([(x, per_variant[v][seed]["success"]) for x, v in points
-                              if not floors[v]["left_out"] and seed in per_variant.get(v, {})])
+                              if not floors[v]["left_out"] and seed in per_variant.get(v, {})], relative)
                   for axis, points in axes.items() if axis != tasks.ERROR_SEED]
         values = [v for v in values if math.isfinite(v)]   # an axis with no variant in besides the task: none
         out[seed] = float(np.mean(values)) if values else math.nan
@@ -165,7 +165,7 @@ def sweep_markdown(cfg, results):
     """The sweep's tables in table.md: per task and hand, SR from perturbed frame 0 at each variant per
     policy (mean over seeds [95 % bootstrap interval], the inputs at the clip), beside the variant's
     floors; then each policy's robustness and P(policy > mlp) on it."""
-    lines, robust = [], {}
+    lines, robust, area = [], {}, {}
     for task, hand, found, floors in swept(cfg, results):
         policies = [p for p in cfg.policies if p in found]
         lines += [f"### {task}, {hand}", "", "| variant | replay SR (%) | clean replay SR (%) | "
@@ -187,6 +187,7 @@ def sweep_markdown(cfg, results):
         lines.append("")
         for p in policies:
             robust[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors)
+            area[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors, relative=False)
     if not lines:
         return []
     head = ["## Zero-shot sweep (`bench.py table --zero-shot --sweep`)", "",
@@ -195,22 +196,27 @@ def sweep_markdown(cfg, results):
             "over seeds (with 3 seeds their min and max). Beside it, the share of the policy's normalised inputs at "
             "the running normaliser's clip: high where a feature nearly constant in training moves on the new part. "
             "Left out: a variant whose reference is not built, or whose clean replay does not follow the motion.", ""]
-    tail = ["| task | hand | policy | seeds | robustness [95 %] (per seed) | P(policy > mlp) [95 %] |",
-            "|---|---|---|---|---|---|"]
+    tail = ["| task | hand | policy | seeds | robustness [95 %] (per seed) | P(policy > mlp) [95 %] | "
+            "SR over the scales (%) [95 %] (per seed) |", "|---|---|---|---|---|---|---|"]
     for (task, hand, p), per_seed in robust.items():
         values = list(per_seed.values())
         kept = [v for v in values if math.isfinite(v)]
         versus = "-"
         mlp = [v for v in robust.get((task, hand, "mlp"), {}).values() if math.isfinite(v)]
         if p != "mlp" and kept and mlp:
-            versus = stats.format_interval(*stats.probability_of_improvement_interval({task: kept}, {task: mlp}))
+            versus = stats.format_interval(*stats.probability_of_improvement_interval({task: kept}, {task: mlp}),
+                                           digits=2, scale=1)
         cell = stats.format_interval(*stats.mean_interval(kept), digits=0) if kept else "-"
+        mean_sr = list(area[task, hand, p].values())
         tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {cell} "
-                    f"({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in values)}) | {versus} |")
+                    f"({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in values)}) | {versus} | "
+                    f"{stats.format_interval(*stats.mean_interval(mean_sr), digits=0)} "
+                    f"({' / '.join(f'{v * 100:.0f}' for v in mean_sr)}) |")
     return head + lines + ["Robustness (%): per seed, the area under SR against log(scale) over each scale axis's "
                            "variants that are in, over the log range, relative to the seed's SR at 1.0, averaged "
                            "over the axes (100: as good on every variant as at home; a seed with SR 0 at 1.0 has "
-                           "none).", ""] + tail + [""]
+                           "none; above 100: better on the variants than at home). SR over the scales: the same area "
+                           "without dividing by the SR at 1.0, the mean SR over the log range.", ""] + tail + [""]
 
 
 def write_sweep_figures(cfg, results):
