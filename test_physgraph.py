@@ -3034,7 +3034,10 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
                 table_tool.metric_of(own, "replay", "mean", "frame0", "success"))
             assert 0.0 <= got["clip_share"] <= 1.0 and got["episodes"] == 2
     assert "## Zero-shot sweep (`bench.py table --zero-shot --sweep`)" in md and "| cut_bread@tool_scale=0.8 | " in md
-    assert "| cut_bread | artimano | nobias | " in md                      # the robustness table
+    row = next(x for x in md.splitlines() if x.startswith("| cut_bread | artimano | nobias | "))   # the robustness table
+    p_cell, over_cell = row.split(" | ")[-2:]         # P(nobias > mlp) as a probability, then the SR over the scales
+    assert re.fullmatch(r"-|\d\.\d\d \[\d\.\d\d, \d\.\d\d\]", p_cell), row
+    assert re.fullmatch(r"(-|\d+ \[\d+, \d+\]) \((-|\d+)\) \|", over_cell), row
     figure = ET.parse(tmp_path / "table" / "sweep_cut_bread_artimano.svg")
     legend = {t.text for t in figure.iter(f"{SVG}text")}
     assert {"nobias (1 seed)", "mlp (1 seed)", "zero-action replay"} <= legend
@@ -3066,6 +3069,7 @@ def test_clip_share_counts_normalised_inputs_at_the_clip_but_not_padding_or_fixe
     share({"flat": torch.tensor([[9.0, 0.0, -5.0, 100.0], [1.0, 2.0, 3.0, 100.0]])}, np.array([True, True]))
     share({"flat": torch.tensor([[9.0, 9.0, 9.0, 9.0]])}, np.array([False]))         # ended: not counted
     assert (share.at_clip, share.seen) == (2, 6)                   # 9 and -5 of 3 normalised features x 2 envs
+    assert share.most() == {}                                      # no env: nothing to name them by
     e = envlib.Env("spread_bread", num_envs=1, tokens="shape")     # tokens padded per type; shape codes fixed
     share = evaltool.ClipShare(ppo.make_policy("physgraph", e), e)
     T_env, F_env = len(e.graph["token_type"]), max(e.graph["token_dim"])

@@ -90,7 +90,8 @@ class ClipShare:
     normaliser's clip (+-NORM_CLIP), over the features it normalises (not the fixed-scale ones, not a
     token's padding) of the envs still in their first episode (all envs if running is None), per feature.
     A feature nearly constant in training (a grasp offset, a part's size) saturates there on a new part:
-    a failure of the input, not the physics. `most()` names the features most often at the clip."""
+    a failure of the input, not the physics. `most()` names the features most often at the clip. env:
+    the policy's Env (its layouts name the features); None only for an MLP, whose flat vector holds only real ones."""
 
     def __init__(self, policy, env):
         tokens = hasattr(policy, "token_norm")
@@ -105,7 +106,7 @@ class ClipShare:
         self.scaled = real & ~self.norm.fixed
         slots = feature_names(env) if env is not None else None                          # (T * F,)
         self.names = None if slots is None else slots.reshape(real.shape) if tokens else slots[env.flat_index]
-        self.clipped, self.rows = torch.zeros(self.scaled.shape), 0                      # per feature; samples
+        self.clipped, self.rows = torch.zeros(self.scaled.shape, dtype=torch.int64), 0   # per feature; samples
 
     def __call__(self, obs, running=None):
         x = obs[self.key] if running is None else obs[self.key][torch.as_tensor(running)]   # (b, T, F) or (b, D)
@@ -124,7 +125,10 @@ class ClipShare:
         return self.at_clip / self.seen if self.seen else math.nan
 
     def most(self, n=3):
-        """The n named features most often at the clip: {name: share of its normalised inputs there}."""
+        """The n named features most often at the clip: {name: share of its normalised inputs there}
+        ({} without an env to name them)."""
+        if self.names is None:
+            return {}
         counts = {}
         for name, c, scaled in zip(self.names.reshape(-1), self.clipped.reshape(-1).tolist(), self.scaled.reshape(-1).tolist()):
             if scaled:

@@ -208,10 +208,11 @@ def sweep_markdown(cfg, results):
                                            digits=2, scale=1)
         cell = stats.format_interval(*stats.mean_interval(kept), digits=0) if kept else "-"
         mean_sr = list(area[task, hand, p].values())
+        finite = [v for v in mean_sr if math.isfinite(v)]   # NaN: a seed with no scale variant evaluated yet
+        over = stats.format_interval(*stats.mean_interval(finite), digits=0) if finite else "-"
         tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {cell} "
                     f"({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in values)}) | {versus} | "
-                    f"{stats.format_interval(*stats.mean_interval(mean_sr), digits=0)} "
-                    f"({' / '.join(f'{v * 100:.0f}' for v in mean_sr)}) |")
+                    f"{over} ({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in mean_sr)}) |")
     return head + lines + ["Robustness (%): per seed, the area under SR against log(scale) over each scale axis's "
                            "variants that are in, over the log range, relative to the seed's SR at 1.0, averaged "
                            "over the axes (100: as good on every variant as at home; a seed with SR 0 at 1.0 has "
