@@ -161,6 +161,14 @@ def seed_robustness(per_variant, axes, floors, relative=True):
     return out
 
 
+def seeds_cell(values):
+    """Per-seed fractions as 'mean [95 %] (seed / seed / ...)' in %; a NaN seed (no number: SR 0 at home, or
+    no scale variant evaluated yet) shows '-' and is left out of the mean."""
+    kept = [v for v in values if math.isfinite(v)]
+    mean = stats.format_interval(*stats.mean_interval(kept), digits=0) if kept else "-"
+    return f"{mean} ({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in values)})"
+
+
 def sweep_markdown(cfg, results):
     """The sweep's tables in table.md: per task and hand, SR from perturbed frame 0 at each variant per
     policy (mean over seeds [95 % bootstrap interval], the inputs at the clip), beside the variant's
@@ -206,13 +214,8 @@ def sweep_markdown(cfg, results):
         if p != "mlp" and kept and mlp:
             versus = stats.format_interval(*stats.probability_of_improvement_interval({task: kept}, {task: mlp}),
                                            digits=2, scale=1)
-        cell = stats.format_interval(*stats.mean_interval(kept), digits=0) if kept else "-"
-        mean_sr = list(area[task, hand, p].values())
-        finite = [v for v in mean_sr if math.isfinite(v)]   # NaN: a seed with no scale variant evaluated yet
-        over = stats.format_interval(*stats.mean_interval(finite), digits=0) if finite else "-"
-        tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {cell} "
-                    f"({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in values)}) | {versus} | "
-                    f"{over} ({' / '.join('-' if math.isnan(v) else f'{v * 100:.0f}' for v in mean_sr)}) |")
+        tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {seeds_cell(values)} | {versus} | "
+                    f"{seeds_cell(list(area[task, hand, p].values()))} |")
     return head + lines + ["Robustness (%): per seed, the area under SR against log(scale) over each scale axis's "
                            "variants that are in, over the log range, relative to the seed's SR at 1.0, averaged "
                            "over the axes (100: as good on every variant as at home; a seed with SR 0 at 1.0 has "
