@@ -2585,9 +2585,10 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
     # 32 env steps per iteration: 1/4 (24 steps) is passed at 32, 2/4 (48) at 64, 3/4 and 4/4 at 96
     assert [(int(r["env_steps"]), float(r["budget_share"])) for r in curve] == [(32, 0.25), (64, 0.5), (96, 0.75), (96, 1.0)]
     assert all(0.0 <= float(r["success"]) <= 1.0 and r["episodes"] == "2" for r in curve)
-    assert [float(r["E_t"]) for r in curve] == GOLDEN_CURVE_E_T   # as the in-loop checks of ppo.py at bec4df9
+    assert [float(r["E_t"]) for r in curve] == pytest.approx(GOLDEN_CURVE_E_T, rel=GOLDEN_REL)
     rows = json.load(open(os.path.join(run, "evaluation.json")))["rows"]
-    assert [(r["actions"], r["policy"], r["start"], r["success"], r["E_t"], r["E_j"]) for r in rows] == GOLDEN_EVALUATION
+    assert [(r["actions"], r["policy"], r["start"], r["success"]) for r in rows] == [g[:4] for g in GOLDEN_EVALUATION]
+    assert [(r["E_t"], r["E_j"]) for r in rows] == [pytest.approx(g[4:], rel=GOLDEN_REL) for g in GOLDEN_EVALUATION]
     ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
     ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
     torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
@@ -2599,7 +2600,11 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
 
 # curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
 # (`ppo.py --envs 4 --horizon 8 --minibatch 16 --epochs 1 --eval-episodes 2 --checkpoint-every 1 --policy nobias
-#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`)
+#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`), on an
+# AVX2 CPU. Equal to the last digit on that CPU; the errors within GOLDEN_REL elsewhere: torch's and
+# numpy's kernels sum in another order on AVX-512 (the policy's E_t 1e-4 to 6e-4 apart after training,
+# the replay's 1e-14), while another training seed moves the final policy's E_t by 1 to 25 % (`--seed 1`).
+GOLDEN_REL = 1e-2
 GOLDEN_CURVE_E_T = [0.4600997429372292, 0.45719545963620223, 0.4583331664311441, 0.4583331664311441]
 
 GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
