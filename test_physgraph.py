@@ -2941,11 +2941,27 @@ def test_table_refuses_a_folder_that_holds_another_run(tmp_path, capsys):
     (["--", "--no-eval"], "--no-eval cannot follow `--`"),
     (["--", "--tokens", "release"], "--tokens cannot follow `--`"),
     (["--tokens", "mixed"], "unknown token layout 'mixed'; valid token layouts: release, current"),
+    (["--skip", "cut_bread"], "--skip takes TASK/HAND cells of this table (--tasks x --hands, e.g. cut_bread/artimano); got 'cut_bread'"),
+    (["--skip", "cut_bread/shadow"], "--skip takes TASK/HAND cells of this table"),
+    (["--tasks", "cut_bread", "--skip", "cut_bread/artimano"], "--skip leaves no cell of the table"),
 ])
 def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
     assert bench.main(["table", "--dry-run"] + argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_table_skip_leaves_a_cell_out_of_the_runs_and_the_aggregate(tmp_path):
+    cfg = _table(tmp_path, "--tasks", "cut_bread,scoop_bowl", "--hands", "shadow,inspire", "--policies", "mlp",
+                 "--seeds", "0", "--skip", "scoop_bowl/inspire")
+    assert cfg.cells() == [("cut_bread", "shadow"), ("cut_bread", "inspire"), ("scoop_bowl", "shadow")]
+    assert [r.name for r in cfg.runs()] == ["cut_bread_shadow_mlp_s0", "cut_bread_inspire_mlp_s0", "scoop_bowl_shadow_mlp_s0"]
+    for run in cfg.runs():
+        _fake_finished_run(cfg, run, 1.0, 1.0)
+    table_tool.write_table(cfg)
+    md = (tmp_path / "table" / "table.md").read_text()
+    assert "Left out (`--skip`): scoop_bowl (inspire)." in md and "Not finished" not in md
+    assert "count: cut_bread (shadow), cut_bread (inspire), scoop_bowl (shadow)." in md and "until complete" not in md
 
 
 def test_table_time_left_from_finished_runs_of_each_policy():

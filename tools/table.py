@@ -124,10 +124,15 @@ class TableConfig:
     zero_shot: bool = False  # after training: every finished run evaluated on its task's zero-shot variants
     variants: tuple = ()     # with zero_shot, also on these variants of its task (tasks.get(task, variant))
     sweep: bool = False      # with zero_shot, also on every variant of its task's graded sweep (tools/sweep.py)
+    skip: tuple = ()         # (task, hand) cells left out of the table (--skip)
+
+    def cells(self):
+        """Every (task, hand) of the table but those of --skip, in table order."""
+        return [(t, h) for t in self.tasks for h in self.hands if (t, h) not in self.skip]
 
     def runs(self):
         """Every run, seed by seed, so that one seed of every task and policy finishes first."""
-        return [TableRun(t, h, p, s) for s in self.seeds for t in self.tasks for h in self.hands for p in self.policies]
+        return [TableRun(t, h, p, s) for s in self.seeds for t, h in self.cells() for p in self.policies]
 
     def run_dir(self, run):
         return os.path.join(self.out, run.name)
@@ -149,6 +154,7 @@ def table_parser():
     parser.add_argument("--tasks", default=",".join(PAPER_TASKS), help="comma-separated tasks (default: the paper's six)")
     parser.add_argument("--policies", default=",".join(ppo.POLICIES), help="comma-separated policies (default: all three)")
     parser.add_argument("--hands", default="artimano", help="comma-separated hands (Table II: shadow, allegro, inspire)")
+    parser.add_argument("--skip", default="", help="comma-separated TASK/HAND cells left out (e.g. scoop_bowl/inspire)")
     parser.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2; --quick: 0)")
     parser.add_argument("--steps", type=int, default=None,
                         help=f"env steps of every run (default {TABLE_DEFAULTS['steps']}; --quick: {QUICK['steps']})")
@@ -189,6 +195,20 @@ def parse_names(flag, kind, text, valid):
     return names
 
 
+def parse_skip(text, task_names, hands):
+    """--skip: comma-separated TASK/HAND pairs, each a cell of the table, as (task, hand) tuples."""
+    cells = []
+    for piece in [p.strip() for p in text.split(",") if p.strip()]:
+        task, _, hand = piece.partition("/")
+        if (task, hand) not in [(t, h) for t in task_names for h in hands]:
+            raise ppo.UsageError(f"--skip takes TASK/HAND cells of this table (--tasks x --hands, e.g. "
+                                 f"{task_names[0]}/{hands[0]}); got '{piece}'")
+        cells.append((task, hand))
+    if len(cells) == len(task_names) * len(hands):
+        raise ppo.UsageError("--skip leaves no cell of the table")
+    return tuple(cells)
+
+
 def parse_seeds(text):
     """Comma-separated whole numbers >= 0, none twice."""
     try:
@@ -218,6 +238,7 @@ def parse_table_args(argv):
         out=os.path.abspath(a.out or preset["out"]), reference=a.reference, envs=a.envs,
         eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, no_train=a.no_train, zero_shot=a.zero_shot,
         variants=tuple(a.variant), sweep=a.sweep, command=shlex.join(["python", "bench.py", "table"] + list(argv)))
+    cfg.skip = parse_skip(a.skip, cfg.tasks, cfg.hands)
     check_variants(cfg)
     ppo.check_choice("reference", cfg.reference, tasks.RECIPES)
     ppo.check_choice("token layout", cfg.tokens, envlib.TOKEN_LAYOUTS)
@@ -410,8 +431,8 @@ def run_table(cfg):
     plan = [(run, run_status(run, cfg)) for run in cfg.runs()]
     todo = [(run, status) for run, status in plan if status != "finished"]
     counts = {s: sum(1 for _, st in plan if st == s) for s in ("finished", "resume", "new")}
-    print(f"table: {len(plan)} runs ({len(cfg.tasks)} tasks x {len(cfg.hands)} hands x {len(cfg.policies)} policies "
-          f"x {len(cfg.seeds)} seeds), {cfg.steps} env steps each, {cfg.jobs} at a time: {counts['finished']} finished, "
+    cells = f"{len(cfg.tasks)} tasks x {len(cfg.hands)} hands" + (f" but {len(cfg.skip)} skipped" if cfg.skip else "")
+    print(f"table: {len(plan)} runs ({cells} x {len(cfg.policies)} policies x {len(cfg.seeds)} seeds), {cfg.steps} env steps each, {cfg.jobs} at a time: {counts['finished']} finished, "
           f"{counts['resume']} to continue, {counts['new']} to train; out {cfg.out}", flush=True)
     if cfg.dry_run:
         for run, status in todo:
@@ -687,6 +708,8 @@ def table_markdown(cfg, rows, results):
              "policies, not the values. ManipTrans is the paper's MLP baseline, here `mlp`.",
              f"- This table written by: {ppo.provenance_line(ppo.provenance(table_process_args()))}.",
              f"- The finished runs' own provenance (`evaluation.json`): {run_provenance(results)}.", ""]
+    if cfg.skip:
+        lines += [f"Left out (`--skip`): {', '.join(stratum(t, h) for t, h in cfg.skip)}.", ""]
     if missing:
         lines += [f"Not finished ({len(missing)} of {len(cfg.runs())} runs): {', '.join(missing)}.", ""]
     lines += (aggregate_markdown(cfg, results) + parameters_markdown(cfg, results) + zero_shot_markdown(cfg, results)
@@ -749,7 +772,7 @@ def aggregate_markdown(cfg, results):
     scores = {p: s for p, s in scores.items() if s}
     if not scores:
         return []
-    strata = [stratum(task, hand) for task in cfg.tasks for hand in cfg.hands]   # in table order
+    strata = [stratum(task, hand) for task, hand in cfg.cells()]   # in table order
     complete = [t for t in strata if all(len(s.get(t, [])) == len(cfg.seeds) for s in scores.values())]
     absent = [p for p in cfg.policies if p not in scores]
     partial = [f"{t}: {sum(len(s.get(t, [])) for s in scores.values())} of {len(cfg.seeds) * len(scores)} runs"
