@@ -2588,7 +2588,8 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
     assert [float(r["E_t"]) for r in curve] == pytest.approx(GOLDEN_CURVE_E_T, rel=GOLDEN_REL)
     rows = json.load(open(os.path.join(run, "evaluation.json")))["rows"]
     assert [(r["actions"], r["policy"], r["start"], r["success"]) for r in rows] == [g[:4] for g in GOLDEN_EVALUATION]
-    assert [(r["E_t"], r["E_j"]) for r in rows] == [pytest.approx(g[4:], rel=GOLDEN_REL) for g in GOLDEN_EVALUATION]
+    assert [e for r in rows for e in (r["E_t"], r["E_j"])] == pytest.approx([e for g in GOLDEN_EVALUATION for e in g[4:]],
+                                                                           rel=GOLDEN_REL)
     ckpt = torch.load(os.path.join(run, "checkpoint.pt"), weights_only=False)
     ckpt["state"]["curve_points"] = 1                               # as if killed after the first quarter
     torch.save(ckpt, os.path.join(run, "checkpoint.pt"))
@@ -2600,11 +2601,12 @@ def test_curve_checks_at_the_budget_quarters_leave_training_unchanged(tmp_path):
 
 # curve.csv and evaluation.json of a fixed-seed run as the in-loop checks of ppo.py at bec4df9 printed them
 # (`ppo.py --envs 4 --horizon 8 --minibatch 16 --epochs 1 --eval-episodes 2 --checkpoint-every 1 --policy nobias
-#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`), on an
-# AVX2 CPU. Equal to the last digit on that CPU; the errors within GOLDEN_REL elsewhere: torch's and
-# numpy's kernels sum in another order on AVX-512 (the policy's E_t 1e-4 to 6e-4 apart after training,
-# the replay's 1e-14), while another training seed moves the final policy's E_t by 1 to 25 % (`--seed 1`).
-GOLDEN_REL = 1e-2
+#  --task cut_bread --steps 96 --curve-episodes 2 --no-report --threads 1 --physics-threads 1`) on an
+# AVX2 CPU. SR must be equal; E_t and E_j within GOLDEN_REL (relative), because torch's and numpy's
+# kernels sum in another order elsewhere: on an AVX-512 EPYC the policy's errors differ by up to 6e-4
+# relative after training, the replay's by 1e-14, while another training seed (`--seed 1`) moves the
+# final policy's E_t by 1 to 25 %.
+GOLDEN_REL = 3e-3
 GOLDEN_CURVE_E_T = [0.4600997429372292, 0.45719545963620223, 0.4583331664311441, 0.4583331664311441]
 
 GOLDEN_EVALUATION = [  # (actions, policy, start, SR, E_t, E_j)
@@ -2953,8 +2955,8 @@ def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
 
 def test_table_skip_leaves_a_cell_out_of_the_runs_and_the_aggregate(tmp_path):
     cfg = _table(tmp_path, "--tasks", "cut_bread,scoop_bowl", "--hands", "shadow,inspire", "--policies", "mlp",
-                 "--seeds", "0", "--skip", "scoop_bowl/inspire")
-    assert cfg.cells() == [("cut_bread", "shadow"), ("cut_bread", "inspire"), ("scoop_bowl", "shadow")]
+                 "--seeds", "0", "--skip", "scoop_bowl/inspire,scoop_bowl/inspire")
+    assert cfg.skip == (("scoop_bowl", "inspire"),) and cfg.cells() == [("cut_bread", "shadow"), ("cut_bread", "inspire"), ("scoop_bowl", "shadow")]
     assert [r.name for r in cfg.runs()] == ["cut_bread_shadow_mlp_s0", "cut_bread_inspire_mlp_s0", "scoop_bowl_shadow_mlp_s0"]
     for run in cfg.runs():
         _fake_finished_run(cfg, run, 1.0, 1.0)

@@ -130,13 +130,12 @@ def read_sweep(cfg, results, task, hand):
 def swept(cfg, results):
     """(task, hand, read_sweep's {policy: {variant: {seed: file}}}, the variant floors) of every task and
     hand of the table with sweep files and floors."""
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
-            found = read_sweep(cfg, results, task, hand)
-            if found and os.path.isfile(path):
-                with open(path) as f:
-                    yield task, hand, found, json.load(f)["variants"]
+    for task, hand in cfg.cells():
+        path = os.path.join(cfg.out, f"sweep_floors_{task}_{hand}.json")
+        found = read_sweep(cfg, results, task, hand)
+        if found and os.path.isfile(path):
+            with open(path) as f:
+                yield task, hand, found, json.load(f)["variants"]
 
 
 def robustness(points, relative=True):

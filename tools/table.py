@@ -204,6 +204,7 @@ def parse_skip(text, task_names, hands):
             raise ppo.UsageError(f"--skip takes TASK/HAND cells of this table (--tasks x --hands, e.g. "
                                  f"{task_names[0]}/{hands[0]}); got '{piece}'")
         cells.append((task, hand))
+    cells = list(dict.fromkeys(cells))   # a cell named twice is skipped once
     if len(cells) == len(task_names) * len(hands):
         raise ppo.UsageError("--skip leaves no cell of the table")
     return tuple(cells)
@@ -270,8 +271,8 @@ def check_variants(cfg):
 def build_variant_references(cfg):
     """The reference of every variant of the table for every hand, made before anything trains, so that one
     whose reference cannot be built (tasks.ReferenceBuildError) stops the table at once (a UsageError, one line)."""
-    for task, variant in ((t, v) for v in cfg.variants for t in cfg.tasks):
-        for hand in cfg.hands:
+    for variant in cfg.variants:
+        for task, hand in cfg.cells():
             try:
                 tasks.load_reference(tasks.get(task, variant), hand, cfg.reference)
             except tasks.ReferenceBuildError as exc:
@@ -431,7 +432,8 @@ def run_table(cfg):
     plan = [(run, run_status(run, cfg)) for run in cfg.runs()]
     todo = [(run, status) for run, status in plan if status != "finished"]
     counts = {s: sum(1 for _, st in plan if st == s) for s in ("finished", "resume", "new")}
-    cells = f"{len(cfg.tasks)} tasks x {len(cfg.hands)} hands" + (f" but {len(cfg.skip)} skipped" if cfg.skip else "")
+    cells = (f"{len(cfg.cells())} of {len(cfg.tasks) * len(cfg.hands)} task x hand cells" if cfg.skip
+             else f"{len(cfg.tasks)} tasks x {len(cfg.hands)} hands")
     print(f"table: {len(plan)} runs ({cells} x {len(cfg.policies)} policies x {len(cfg.seeds)} seeds), {cfg.steps} env steps each, {cfg.jobs} at a time: {counts['finished']} finished, "
           f"{counts['resume']} to continue, {counts['new']} to train; out {cfg.out}", flush=True)
     if cfg.dry_run:
@@ -612,42 +614,41 @@ def aggregate_rows(cfg, results):
     marked (highest headline SR, then lowest E_t), then the floors: the zero-action replay (over
     every run of the task) and each policy's noisy replay. Returns a list of dicts."""
     rows = []
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            group = []
-            for kind, label, owners in table_row_specs(cfg.policies):
-                runs = [r for r in results if (r.task, r.hand) == (task, hand) and r.policy in owners]
-                if not runs:
-                    continue
-                row = {"task": task, "hand": hand, "row": label, "kind": kind,
-                       "policy": "" if kind == "replay" else owners[0], "runs": len(runs), "best": False}
-                for column, actions, start, metric in TABLE_METRICS:
-                    values = [metric_of(results[r]["evaluation"], kind, actions, start, metric) for r in runs]
-                    mean, std = mean_std(values) if None not in values else (None, None)
-                    row[f"{column}_mean"], row[f"{column}_std"] = mean, std
-                if kind == "policy":
-                    runs = sorted(runs, key=lambda r: r.seed)
-                    headline = [metric_of(results[r]["evaluation"], kind, "mean", "frame0", "success") for r in runs]
-                    _, row["SR_low"], row["SR_high"] = stats.mean_interval(headline)
-                    row["SR_seeds"] = " / ".join(f"{v * 100:.0f}" for v in headline)
-                    row["SR_sampled_seeds"] = " / ".join(
-                        f"{metric_of(results[r]['evaluation'], kind, 'sampled', 'frame0', 'success') * 100:.0f}" for r in runs)
-                    aucs = [curve_auc(results[r]["curve"]) for r in runs]
-                    row["curve_auc"] = statistics.fmean(aucs) if None not in aucs else None
-                    progress = [results[r]["progress"] for r in runs]
-                    steps = [p["env_steps"][-1] for p in progress]
-                    seconds = [p["seconds"][-1] for p in progress]
-                    row.update(env_steps=statistics.fmean(steps), train_minutes=statistics.fmean(seconds) / 60,
-                               steps_per_s=statistics.fmean(n / s for n, s in zip(steps, seconds)))
-                    paper = PAPER_RESULTS.get((task, hand), {}).get(owners[0])
-                    for name, value in zip(PAPER_METRICS, paper or (None,) * len(PAPER_METRICS)):
-                        row[f"paper_{name}"] = value
-                    row["paper_source"] = paper_source(hand) if paper else ""
-                group.append(row)
-            policies = [r for r in group if r["kind"] == "policy"]
-            if policies:
-                max(policies, key=lambda r: (r["SR_mean"], -r["E_t_mean"]))["best"] = True
-            rows += group
+    for task, hand in cfg.cells():
+        group = []
+        for kind, label, owners in table_row_specs(cfg.policies):
+            runs = [r for r in results if (r.task, r.hand) == (task, hand) and r.policy in owners]
+            if not runs:
+                continue
+            row = {"task": task, "hand": hand, "row": label, "kind": kind,
+                   "policy": "" if kind == "replay" else owners[0], "runs": len(runs), "best": False}
+            for column, actions, start, metric in TABLE_METRICS:
+                values = [metric_of(results[r]["evaluation"], kind, actions, start, metric) for r in runs]
+                mean, std = mean_std(values) if None not in values else (None, None)
+                row[f"{column}_mean"], row[f"{column}_std"] = mean, std
+            if kind == "policy":
+                runs = sorted(runs, key=lambda r: r.seed)
+                headline = [metric_of(results[r]["evaluation"], kind, "mean", "frame0", "success") for r in runs]
+                _, row["SR_low"], row["SR_high"] = stats.mean_interval(headline)
+                row["SR_seeds"] = " / ".join(f"{v * 100:.0f}" for v in headline)
+                row["SR_sampled_seeds"] = " / ".join(
+                    f"{metric_of(results[r]['evaluation'], kind, 'sampled', 'frame0', 'success') * 100:.0f}" for r in runs)
+                aucs = [curve_auc(results[r]["curve"]) for r in runs]
+                row["curve_auc"] = statistics.fmean(aucs) if None not in aucs else None
+                progress = [results[r]["progress"] for r in runs]
+                steps = [p["env_steps"][-1] for p in progress]
+                seconds = [p["seconds"][-1] for p in progress]
+                row.update(env_steps=statistics.fmean(steps), train_minutes=statistics.fmean(seconds) / 60,
+                           steps_per_s=statistics.fmean(n / s for n, s in zip(steps, seconds)))
+                paper = PAPER_RESULTS.get((task, hand), {}).get(owners[0])
+                for name, value in zip(PAPER_METRICS, paper or (None,) * len(PAPER_METRICS)):
+                    row[f"paper_{name}"] = value
+                row["paper_source"] = paper_source(hand) if paper else ""
+            group.append(row)
+        policies = [r for r in group if r["kind"] == "policy"]
+        if policies:
+            max(policies, key=lambda r: (r["SR_mean"], -r["E_t_mean"]))["best"] = True
+        rows += group
     return rows
 
 
@@ -714,35 +715,34 @@ def table_markdown(cfg, rows, results):
         lines += [f"Not finished ({len(missing)} of {len(cfg.runs())} runs): {', '.join(missing)}.", ""]
     lines += (aggregate_markdown(cfg, results) + parameters_markdown(cfg, results) + zero_shot_markdown(cfg, results)
               + (sweep.sweep_markdown(cfg, results) if cfg.sweep else []))
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            group = [r for r in rows if (r["task"], r["hand"]) == (task, hand)]
-            if not group:
-                continue
-            oakink = f" (OakInk2 {PAPER_TASKS[task]})" if task in PAPER_TASKS else ""
-            lines += [f"## {task}{oakink}, {hand}", "",
-                      "| policy | runs | SR frame 0 (%) | [95 % interval] (per seed) | SR random (%) | SR sampled frame 0 "
-                      "/ random (%) (per seed, frame 0) | curve AUC (%) | E_t (cm) "
-                      "| E_r (deg) | E_j (cm) | E_ft (cm) | env steps | train min | steps/s | "
-                      f"paper {paper_source(hand)}: SR (%) / E_t / E_j / E_ft |",
-                      "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-            for r in group:
-                name = f"**{r['row']}** (best)" if r["best"] else (r["row"] if r["kind"] == "policy" else f"*{r['row']}*")
-                sampled = " / ".join(cell(r[f"{c}_mean"], r[f"{c}_std"], 100, 0) for c in ("SR_sampled", "SR_sampled_random"))
-                paper = (" / ".join(f"{r[f'paper_{m}']:.2f}" for m in PAPER_METRICS)
-                         + f" ({PAPER_METHODS[r['policy']]})") if r.get("paper_SR") is not None else "-"
-                training = (f"{r['env_steps']:.0f} | {r['train_minutes']:.1f} | {r['steps_per_s']:.0f}"
-                            if r["kind"] == "policy" else "- | - | -")
-                own = r["kind"] == "policy"
-                interval = f"[{r['SR_low'] * 100:.0f}, {r['SR_high'] * 100:.0f}] ({r['SR_seeds']})" if own else "-"
-                sampled += f" ({r['SR_sampled_seeds']})" if own else ""
-                auc = cell(r["curve_auc"], None, 100, 0) if own else "-"
-                lines.append(f"| {name} | {r['runs']} | {cell(r['SR_mean'], r['SR_std'], 100, 0)} | {interval} | "
-                             f"{cell(r['SR_random_mean'], r['SR_random_std'], 100, 0)} | {sampled} | {auc} | "
-                             f"{cell(r['E_t_mean'], r['E_t_std'])} | {cell(r['E_r_mean'], r['E_r_std'], digits=1)} | "
-                             f"{cell(r['E_j_mean'], r['E_j_std'])} | {cell(r['E_ft_mean'], r['E_ft_std'])} | "
-                             f"{training} | {paper} |")
-            lines += ["", f"Learning curves: [curves_{task}_{hand}.svg](curves_{task}_{hand}.svg)", ""]
+    for task, hand in cfg.cells():
+        group = [r for r in rows if (r["task"], r["hand"]) == (task, hand)]
+        if not group:
+            continue
+        oakink = f" (OakInk2 {PAPER_TASKS[task]})" if task in PAPER_TASKS else ""
+        lines += [f"## {task}{oakink}, {hand}", "",
+                  "| policy | runs | SR frame 0 (%) | [95 % interval] (per seed) | SR random (%) | SR sampled frame 0 "
+                  "/ random (%) (per seed, frame 0) | curve AUC (%) | E_t (cm) "
+                  "| E_r (deg) | E_j (cm) | E_ft (cm) | env steps | train min | steps/s | "
+                  f"paper {paper_source(hand)}: SR (%) / E_t / E_j / E_ft |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in group:
+            name = f"**{r['row']}** (best)" if r["best"] else (r["row"] if r["kind"] == "policy" else f"*{r['row']}*")
+            sampled = " / ".join(cell(r[f"{c}_mean"], r[f"{c}_std"], 100, 0) for c in ("SR_sampled", "SR_sampled_random"))
+            paper = (" / ".join(f"{r[f'paper_{m}']:.2f}" for m in PAPER_METRICS)
+                     + f" ({PAPER_METHODS[r['policy']]})") if r.get("paper_SR") is not None else "-"
+            training = (f"{r['env_steps']:.0f} | {r['train_minutes']:.1f} | {r['steps_per_s']:.0f}"
+                        if r["kind"] == "policy" else "- | - | -")
+            own = r["kind"] == "policy"
+            interval = f"[{r['SR_low'] * 100:.0f}, {r['SR_high'] * 100:.0f}] ({r['SR_seeds']})" if own else "-"
+            sampled += f" ({r['SR_sampled_seeds']})" if own else ""
+            auc = cell(r["curve_auc"], None, 100, 0) if own else "-"
+            lines.append(f"| {name} | {r['runs']} | {cell(r['SR_mean'], r['SR_std'], 100, 0)} | {interval} | "
+                         f"{cell(r['SR_random_mean'], r['SR_random_std'], 100, 0)} | {sampled} | {auc} | "
+                         f"{cell(r['E_t_mean'], r['E_t_std'])} | {cell(r['E_r_mean'], r['E_r_std'], digits=1)} | "
+                         f"{cell(r['E_j_mean'], r['E_j_std'])} | {cell(r['E_ft_mean'], r['E_ft_std'])} | "
+                         f"{training} | {paper} |")
+        lines += ["", f"Learning curves: [curves_{task}_{hand}.svg](curves_{task}_{hand}.svg)", ""]
     return "\n".join(lines)
 
 
@@ -927,30 +927,29 @@ def write_curves(cfg, results):
     its seeds, the replay floor dashed under the curve checks) for every task and hand with a finished
     run, and curves.html showing them all. Returns the paths written."""
     paths, sections = [], []
-    for task in cfg.tasks:
-        for hand in cfg.hands:
-            charts = []
-            for source, key, title, y_label, y_range in CURVE_PANELS:
-                per_policy = [(p, [results[r][source] for r in results
-                                   if (r.task, r.hand, r.policy) == (task, hand, p) and results[r][source]])
-                              for p in cfg.policies]
-                per_policy = [(p, curves) for p, curves in per_policy if curves]
-                if per_policy:
-                    series = [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
-                               "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
-                               **curve_series(c, key, interval=source == "curve")}
-                              for p, c in per_policy]
-                    floor = floor_series(cfg, results, task, hand) if source == "curve" else None
-                    charts.append(svg_line_chart(f"{task} ({hand}): {title}", "env steps", y_label,
-                                                 series + ([floor] if floor else []), *CURVE_SIZE,
-                                                 x_range=(0, cfg.steps), y_range=y_range))
-            if not charts:
-                continue
-            svg = svg_panels(charts, *CURVE_SIZE)
-            path = os.path.join(cfg.out, f"curves_{task}_{hand}.svg")
-            ppo.write_atomic(path, svg)
-            paths.append(path)
-            sections.append(f"<h2>{xml_escape(task)}, {xml_escape(hand)}</h2>\n{svg}")
+    for task, hand in cfg.cells():
+        charts = []
+        for source, key, title, y_label, y_range in CURVE_PANELS:
+            per_policy = [(p, [results[r][source] for r in results
+                               if (r.task, r.hand, r.policy) == (task, hand, p) and results[r][source]])
+                          for p in cfg.policies]
+            per_policy = [(p, curves) for p, curves in per_policy if curves]
+            if per_policy:
+                series = [{"label": f"{p} ({len(c)} seed{'s' * (len(c) > 1)})",
+                           "color": CHART_PALETTE[cfg.policies.index(p) % len(CHART_PALETTE)],
+                           **curve_series(c, key, interval=source == "curve")}
+                          for p, c in per_policy]
+                floor = floor_series(cfg, results, task, hand) if source == "curve" else None
+                charts.append(svg_line_chart(f"{task} ({hand}): {title}", "env steps", y_label,
+                                             series + ([floor] if floor else []), *CURVE_SIZE,
+                                             x_range=(0, cfg.steps), y_range=y_range))
+        if not charts:
+            continue
+        svg = svg_panels(charts, *CURVE_SIZE)
+        path = os.path.join(cfg.out, f"curves_{task}_{hand}.svg")
+        ppo.write_atomic(path, svg)
+        paths.append(path)
+        sections.append(f"<h2>{xml_escape(task)}, {xml_escape(hand)}</h2>\n{svg}")
     html = ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>PhysGraph table: learning curves</title>"
             "</head><body>\n<h1>Learning curves</h1>\n<p>Made by <code>" + xml_escape(cfg.command) + "</code>; "
             "the table: <a href=\"table.md\">table.md</a>. Lines: the mean over seeds; bands: for the SR checks "
