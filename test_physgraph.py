@@ -2956,7 +2956,8 @@ def test_table_bad_flags_exit_2_with_one_line(argv, message, capsys):
 def test_table_skip_leaves_a_cell_out_of_the_runs_and_the_aggregate(tmp_path):
     cfg = _table(tmp_path, "--tasks", "cut_bread,scoop_bowl", "--hands", "shadow,inspire", "--policies", "mlp",
                  "--seeds", "0", "--skip", "scoop_bowl/inspire,scoop_bowl/inspire")
-    assert cfg.skip == (("scoop_bowl", "inspire"),) and cfg.cells() == [("cut_bread", "shadow"), ("cut_bread", "inspire"), ("scoop_bowl", "shadow")]
+    assert cfg.skip == (("scoop_bowl", "inspire"),)
+    assert cfg.cells() == [("cut_bread", "shadow"), ("cut_bread", "inspire"), ("scoop_bowl", "shadow")]
     assert [r.name for r in cfg.runs()] == ["cut_bread_shadow_mlp_s0", "cut_bread_inspire_mlp_s0", "scoop_bowl_shadow_mlp_s0"]
     for run in cfg.runs():
         _fake_finished_run(cfg, run, 1.0, 1.0)

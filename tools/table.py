@@ -434,8 +434,9 @@ def run_table(cfg):
     counts = {s: sum(1 for _, st in plan if st == s) for s in ("finished", "resume", "new")}
     cells = (f"{len(cfg.cells())} of {len(cfg.tasks) * len(cfg.hands)} task x hand cells" if cfg.skip
              else f"{len(cfg.tasks)} tasks x {len(cfg.hands)} hands")
-    print(f"table: {len(plan)} runs ({cells} x {len(cfg.policies)} policies x {len(cfg.seeds)} seeds), {cfg.steps} env steps each, {cfg.jobs} at a time: {counts['finished']} finished, "
-          f"{counts['resume']} to continue, {counts['new']} to train; out {cfg.out}", flush=True)
+    print(f"table: {len(plan)} runs ({cells} x {len(cfg.policies)} policies x {len(cfg.seeds)} seeds), {cfg.steps} env "
+          f"steps each, {cfg.jobs} at a time: {counts['finished']} finished, {counts['resume']} to continue, "
+          f"{counts['new']} to train; out {cfg.out}", flush=True)
     if cfg.dry_run:
         for run, status in todo:
             print(shlex.join(train_command(run, cfg, status)))
