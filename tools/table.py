@@ -708,7 +708,7 @@ def table_markdown(cfg, rows, results):
              "to the hand, Isaac Gym with 4096 envs and the best checkpoint within 8k epochs. Here the references "
              "are synthesised and the budget is small: the references differ, so compare the ordering of the "
              "policies, not the values. ManipTrans is the paper's MLP baseline, here `mlp`.",
-             f"- This table written by: {ppo.provenance_line(ppo.provenance(table_process_args()))}.",
+             f"- This table written by: {ppo.provenance_line(ppo.provenance(table_process_args(cfg)))}.",
              f"- The finished runs' own provenance (`evaluation.json`): {run_provenance(results)}.", ""]
     if cfg.skip:
         lines += [f"Left out (`--skip`): {', '.join(stratum(t, h) for t, h in cfg.skip)}.", ""]
@@ -870,11 +870,10 @@ def parameters_markdown(cfg, results):
     return lines + [""]
 
 
-def table_process_args():
-    """The Args that the table's runs get by default (1 torch and 1 physics thread, the precision
-    `auto` resolves to here), for the provenance line of table.md."""
-    args = ppo.Args(threads=1, physics_threads=1)
-    return dataclasses.replace(args, precision=ppo.resolve_precision(args.precision)[0])
+def table_process_args(cfg):
+    """The Args that a new run of the table gets here (1 torch and 1 physics thread, its precision as
+    resolved on this CPU), for the provenance line of table.md."""
+    return dataclasses.replace(cfg.run_args(cfg.runs()[0]), threads=1, physics_threads=1)
 
 
 def run_provenance(results):
