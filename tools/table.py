@@ -231,15 +231,15 @@ def parse_table_args(argv):
                         ("--steps", steps)):
         if value < 1:
             raise ppo.UsageError(f"{flag} must be 1 or more; got {value}")
+    task_names = parse_names("--tasks", "task", a.tasks, tasks.names())
+    hands = parse_names("--hands", "hand", a.hands, envlib.HANDS)
     cfg = TableConfig(
-        tasks=parse_names("--tasks", "task", a.tasks, tasks.names()),
-        hands=parse_names("--hands", "hand", a.hands, envlib.HANDS),
+        tasks=task_names, hands=hands, skip=parse_skip(a.skip, task_names, hands),
         policies=parse_names("--policies", "policy", a.policies, ppo.POLICIES),
         seeds=parse_seeds(a.seeds if a.seeds is not None else preset["seeds"]), steps=steps, jobs=a.jobs,
         out=os.path.abspath(a.out or preset["out"]), reference=a.reference, envs=a.envs,
         eval_episodes=a.eval_episodes, tokens=a.tokens, ppo_flags=ppo_flags, dry_run=a.dry_run, no_train=a.no_train, zero_shot=a.zero_shot,
         variants=tuple(a.variant), sweep=a.sweep, command=shlex.join(["python", "bench.py", "table"] + list(argv)))
-    cfg.skip = parse_skip(a.skip, cfg.tasks, cfg.hands)
     check_variants(cfg)
     ppo.check_choice("reference", cfg.reference, tasks.RECIPES)
     ppo.check_choice("token layout", cfg.tokens, envlib.TOKEN_LAYOUTS)
