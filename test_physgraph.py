@@ -2655,6 +2655,18 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
 
 # ---- the replay tool: tools/replay.py ----
 
+def test_largest_tip_step_finds_the_one_frame_a_fingertip_jumps():
+    """A reference whose second tip moves 3 mm per frame but 50 mm between frames 6 and 7 (a finger moved
+    out of a part in one frame): that move, that tip, at frame 7's time."""
+    K = 10
+    tip_pos = np.zeros((K, 2, 3))
+    tip_pos[:, 1, 0] = 0.003 * np.arange(K)
+    tip_pos[7:, 1, 2] += 0.05
+    step_mm, tip, at_s = replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])
+    assert step_mm == pytest.approx(1000 * math.hypot(0.003, 0.05)) and tip == "lh_thumb"
+    assert at_s == pytest.approx(7 / tasks.FPS)
+
+
 @pytest.mark.slow
 def test_replay_tool_reports_a_checkpoint_as_ppo_evaluates_it(tiny_run, capsys):
     """`python -m tools.replay --checkpoint`: the policy's and the replay's frame-0 success and E_t are

@@ -23,7 +23,7 @@ import torch
 import ppo
 import tasks
 from tools import evaluate
-from env import HANDS, Env
+from env import HANDS, SIDES, Env
 
 # A hand x task is a benchmark when, from perturbed frame 0, the clean reference's zero-action replay
 # follows the motion (the grasp holds the part), and the demonstration's fails, but not at once.
@@ -93,13 +93,25 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
     ref = env.ref
     in_contact = ref["part_dist"] <= 0
     facts = {"replay_" + k: v for k, v in rollout_facts(env, zero_actions(env)).items()}
+    step_mm, tip, at_s = largest_tip_step(ref, [f"{s}_{f}" for s in SIDES for f in env.fingers])
     return {
         "task": env.task.name, "reference": env.reference, "frames": env.num_frames, **tasks.penetration_report(ref),
         "preload": ref["preload"],
         "reference_contact_s": float(in_contact.sum() / tasks.FPS),
         "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
+        "reference_largest_tip_step": f"{step_mm:.1f} mm ({tip}, at {at_s:.2f} s)",
         "replay_success_random_start": replay_success(task, hand, reference, episodes), **facts,
     }
+
+
+def largest_tip_step(ref, tip_names):
+    """The largest move of one fingertip's reference between two consecutive frames: (mm, the tip's name
+    of tip_names (2D,), the time it ends at in s). A finger moved out of a part in a single frame (a
+    retargeted hand's longer finger in the other part's path) moves it by centimetres, faster than the
+    finger's PD can follow, and the zero-action replay then fails on that fingertip."""
+    step = np.linalg.norm(np.diff(ref["tip_pos"], axis=0), axis=-1)   # (K - 1, 2D) m
+    k, tip = np.unravel_index(np.argmax(step), step.shape)
+    return 1000 * float(step[k, tip]), tip_names[tip], (k + 1) / tasks.FPS
 
 
 def checkpoint_report(path, episodes=64, seed=1234, task="", variant=""):
