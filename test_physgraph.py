@@ -2657,14 +2657,20 @@ def test_zero_shot_evaluation_of_a_checkpoint_on_another_task(tiny_run, capfd):
 
 def test_largest_tip_step_finds_the_one_frame_a_fingertip_jumps():
     """A reference whose second tip moves 3 mm per frame but 50 mm between frames 6 and 7 (a finger moved
-    out of a part in one frame): that move, that tip, at frame 7's time."""
+    out of a part in one frame): that move, that tip, at frame 7's time; the jumps over TIP_JUMP counted,
+    the first one's time."""
     K = 10
     tip_pos = np.zeros((K, 2, 3))
     tip_pos[:, 1, 0] = 0.003 * np.arange(K)
     tip_pos[7:, 1, 2] += 0.05
-    step_mm, tip, at_s = replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])
+    step_mm, tip, at_s, jumps, first_s = replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])
     assert step_mm == pytest.approx(1000 * math.hypot(0.003, 0.05)) and tip == "lh_thumb"
-    assert at_s == pytest.approx(7 / tasks.FPS)
+    assert at_s == first_s == pytest.approx(7 / tasks.FPS) and jumps == 1
+    tip_pos[2:, 0, 1] += 0.021                       # a smaller jump of the first tip, earlier
+    assert replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])[1:] == (
+        "lh_thumb", pytest.approx(7 / tasks.FPS), 2, pytest.approx(2 / tasks.FPS))
+    assert replay_tool.largest_tip_step({"tip_pos": tip_pos[:7]}, ["rh_thumb", "lh_thumb"])[3:] == (1, pytest.approx(2 / tasks.FPS))
+    assert replay_tool.largest_tip_step({"tip_pos": tip_pos[3:7]}, ["rh_thumb", "lh_thumb"])[3:] == (0, None)
 
 
 @pytest.mark.slow

@@ -30,6 +30,7 @@ from env import HANDS, SIDES, Env
 FLOOR_CLEAN_SR = 0.9  # the clean replay's SR at least this
 FLOOR_DEMONSTRATION_SR = 0.10  # the demonstration replay's SR at most this
 FLOOR_DEMONSTRATION_S = 0.3  # the demonstration replay's mean episode at least this long (s): not the first check
+TIP_JUMP = 0.02  # m: a fingertip's reference moving more than this in one frame (1.2 m/s) is a jump no finger follows
 
 
 @torch.no_grad()
@@ -93,25 +94,30 @@ def replay_report(task, hand="artimano", reference="demonstration", episodes=32)
     ref = env.ref
     in_contact = ref["part_dist"] <= 0
     facts = {"replay_" + k: v for k, v in rollout_facts(env, zero_actions(env)).items()}
-    step_mm, tip, at_s = largest_tip_step(ref, [f"{s}_{f}" for s in SIDES for f in env.fingers])
+    step_mm, tip, at_s, jumps, first_s = largest_tip_step(ref, [f"{s}_{f}" for s in SIDES for f in env.fingers])
     return {
         "task": env.task.name, "reference": env.reference, "frames": env.num_frames, **tasks.penetration_report(ref),
         "preload": ref["preload"],
         "reference_contact_s": float(in_contact.sum() / tasks.FPS),
         "reference_first_contact_s": float(np.argmax(in_contact) / tasks.FPS) if in_contact.any() else None,
         "reference_largest_tip_step": f"{step_mm:.1f} mm ({tip}, at {at_s:.2f} s)",
+        "reference_tip_jumps": f"{jumps} frames move a fingertip over {1000 * TIP_JUMP:.0f} mm"
+                               + (f", the first at {first_s:.2f} s" if jumps else ""),
         "replay_success_random_start": replay_success(task, hand, reference, episodes), **facts,
     }
 
 
 def largest_tip_step(ref, tip_names):
     """The largest move of one fingertip's reference between two consecutive frames: (mm, the tip's name
-    of tip_names (2D,), the time it ends at in s). A finger moved out of a part in a single frame (a
-    retargeted hand's longer finger in the other part's path) moves it by centimetres, faster than the
-    finger's PD can follow, and the zero-action replay then fails on that fingertip."""
+    of tip_names (2D,), the time it ends at in s), and how many frames move a tip more than TIP_JUMP
+    with the time the first of them ends at (None if none). A finger moved out of a part in a single
+    frame (a retargeted hand's longer finger in the other part's path) moves it by centimetres, faster
+    than the finger's PD can follow, and the zero-action replay then fails on that fingertip."""
     step = np.linalg.norm(np.diff(ref["tip_pos"], axis=0), axis=-1)   # (K - 1, 2D) m
     k, tip = np.unravel_index(np.argmax(step), step.shape)
-    return 1000 * float(step[k, tip]), tip_names[tip], (k + 1) / tasks.FPS
+    jumps = np.nonzero(step.max(1) > TIP_JUMP)[0]
+    first = (jumps[0] + 1) / tasks.FPS if len(jumps) else None
+    return 1000 * float(step[k, tip]), tip_names[tip], (k + 1) / tasks.FPS, len(jumps), first
 
 
 def checkpoint_report(path, episodes=64, seed=1234, task="", variant=""):
