@@ -2663,14 +2663,14 @@ def test_largest_tip_step_finds_the_one_frame_a_fingertip_jumps():
     tip_pos = np.zeros((K, 2, 3))
     tip_pos[:, 1, 0] = 0.003 * np.arange(K)
     tip_pos[7:, 1, 2] += 0.05
-    step_mm, tip, at_s, jumps, first_s = replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])
+    steps = lambda frames: replay_tool.largest_tip_step({"tip_pos": frames}, ["rh_thumb", "lh_thumb"])
+    step_mm, tip, at_s, jumps, first_s = steps(tip_pos)
     assert step_mm == pytest.approx(1000 * math.hypot(0.003, 0.05)) and tip == "lh_thumb"
     assert at_s == first_s == pytest.approx(7 / tasks.FPS) and jumps == 1
     tip_pos[2:, 0, 1] += 0.021                       # a smaller jump of the first tip, earlier
-    assert replay_tool.largest_tip_step({"tip_pos": tip_pos}, ["rh_thumb", "lh_thumb"])[1:] == (
-        "lh_thumb", pytest.approx(7 / tasks.FPS), 2, pytest.approx(2 / tasks.FPS))
-    assert replay_tool.largest_tip_step({"tip_pos": tip_pos[:7]}, ["rh_thumb", "lh_thumb"])[3:] == (1, pytest.approx(2 / tasks.FPS))
-    assert replay_tool.largest_tip_step({"tip_pos": tip_pos[3:7]}, ["rh_thumb", "lh_thumb"])[3:] == (0, None)
+    assert steps(tip_pos)[1:] == ("lh_thumb", pytest.approx(7 / tasks.FPS), 2, pytest.approx(2 / tasks.FPS))
+    assert steps(tip_pos[:7])[3:] == (1, pytest.approx(2 / tasks.FPS))
+    assert steps(tip_pos[3:7])[3:] == (0, None)
 
 
 @pytest.mark.slow
