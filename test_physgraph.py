@@ -1020,6 +1020,12 @@ def test_variant_flags_exit_2_with_one_line(capfd, monkeypatch, tmp_path):
     assert exit_.value.code == 2 and err.strip() == f"error: {overlap}"
     with pytest.raises(ppo.UsageError, match=re.escape(overlap)):
         ppo.open_env(ppo.Args(task="cut_bread", variant="tool_scale=3", eval="x.pt"), num_envs=1)
+    monkeypatch.undo()   # a robot hand's reference names the ArtiMANO one it is retargeted from when that fails
+    monkeypatch.setattr(tasks._reference, "CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(tasks._reference, "synthesise_reference", lambda task, hand: failing_check(task, hand))
+    retargeted = f"reference of cut_bread/shadow: retargeted from artimano's, which fails: {overlap}"
+    with pytest.raises(tasks.ReferenceBuildError, match=re.escape(retargeted)):
+        tasks.load_reference(tasks.get("cut_bread"), "shadow", "clean")
 
 
 # ---- contacts and forces against MuJoCo ----

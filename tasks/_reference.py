@@ -456,7 +456,11 @@ def load_reference(task, hand, recipe="demonstration"):
     elif hand == SOURCE_HAND:
         ref = synthesise_reference(task, hand)
     else:
-        ref = retarget_reference(task, hand, load_reference(task, SOURCE_HAND, "clean"))
+        try:
+            source = load_reference(task, SOURCE_HAND, "clean")
+        except ReferenceBuildError as exc:   # say whose reference failed: the label names SOURCE_HAND
+            raise ReferenceBuildError(f"reference of {task.name}/{hand}: retargeted from {SOURCE_HAND}'s, which fails: {exc}") from exc
+        ref = retarget_reference(task, hand, source)
     os.makedirs(CACHE_DIR, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"
     np.savez(tmp, **ref)
