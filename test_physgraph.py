@@ -3084,6 +3084,7 @@ def test_table_end_to_end_two_policies_one_seed(tmp_path, monkeypatch, capsys):
     assert "## Zero-shot sweep (`bench.py table --zero-shot --sweep`)" in md and "| cut_bread@tool_scale=0.8 | " in md
     row = next(x for x in md.splitlines() if x.startswith("| cut_bread | artimano | nobias | "))   # the robustness table
     p_cell, over_cell = row.split(" | ")[-2:]         # P(nobias > mlp) as a probability, then the SR over the scales
+    assert row.split(" | ")[4] == ("tool_scale: none" if floors["tool_scale=0.8"]["left_out"] else "tool_scale 0.8-1")
     assert re.fullmatch(r"-|\d\.\d\d \[\d\.\d\d, \d\.\d\d\]", p_cell), row
     assert re.fullmatch(r"(-|\d+ \[\d+, \d+\]) \((-|\d+)\) \|", over_cell), row
     figure = ET.parse(tmp_path / "table" / "sweep_cut_bread_artimano.svg")
@@ -3104,6 +3105,12 @@ def test_sweep_axes_robustness_and_left_out_variants():
     assert sweep_tool.robustness([(0.8, 0.4), (1.0, 0.4), (1.25, 0.4)], relative=False) == pytest.approx(0.4)
     assert sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)], relative=False) == pytest.approx(0.25)   # no home needed
     assert math.isnan(sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)]))   # nothing at home: no number
+    floors = {v: {"left_out": "x" if v in ("tool_scale=0.7", "object_scale=1.4") or v.startswith("tool_scale=0.7,")
+                  or v.startswith("tool_scale=1.4,") else ""} for _, v in sum(axes.values(), [])}
+    assert sweep_tool.scales_in("cut_bread", floors) == ("tool_scale 0.8-1.4; object_scale 0.7-1.25; "
+                                                         "tool_scale+object_scale 0.8-1.25")   # the spans that are in
+    floors.update({v: {"left_out": "x"} for _, v in axes["tool_scale"] if v})
+    assert sweep_tool.scales_in("cut_bread", floors).startswith("tool_scale: none; ")   # the task itself alone
     f = sweep_tool.floor_of("scoop_bowl", "object_scale=0.7", "artimano", "demonstration", 2)
     assert f == {"left_out": "not built: scoop_bowl@object_scale=0.7: the spoon's bowl (6.0 cm long) leaves no room "
                               "to sweep on the bowl's floor (7.9 cm across at the foot)"}

@@ -160,6 +160,17 @@ def seed_robustness(per_variant, axes, floors, relative=True):
     return out
 
 
+def scales_in(task, floors):
+    """The scales each axis's area spans on the variants that are in: 'tool_scale 0.9-1.4; ...'. The
+    area is over that span, so robustness compares policies on one task and hand, not hands."""
+    spans = []
+    for axis, points in sweep_axes(task).items():
+        xs = [x for x, v in points if not floors[v]["left_out"]]
+        if axis != tasks.ERROR_SEED:
+            spans.append(f"{axis} {min(xs):g}-{max(xs):g}" if len(xs) > 1 else f"{axis}: none")
+    return "; ".join(spans)
+
+
 def seeds_cell(values):
     """Per-seed fractions as 'mean [95 %] (seed / seed / ...)' in %; a NaN seed (no number: SR 0 at home, or
     no scale variant evaluated yet) shows '-' and is left out of the mean."""
@@ -172,7 +183,7 @@ def sweep_markdown(cfg, results):
     """The sweep's tables in table.md: per task and hand, SR from perturbed frame 0 at each variant per
     policy (mean over seeds [95 % bootstrap interval], the inputs at the clip), beside the variant's
     floors; then each policy's robustness and P(policy > mlp) on it."""
-    lines, robust, area = [], {}, {}
+    lines, robust, area, spans = [], {}, {}, {}
     for task, hand, found, floors in swept(cfg, results):
         policies = [p for p in cfg.policies if p in found]
         lines += [f"### {task}, {hand}", "", "| variant | replay SR (%) | clean replay SR (%) | "
@@ -192,6 +203,7 @@ def sweep_markdown(cfg, results):
             lines.append(f"| {tasks.variant_name(task, variant)} | {f[cfg.reference] * 100:.0f} | {f['clean'] * 100:.0f} | "
                          + " | ".join(cells) + " |")
         lines.append("")
+        spans[task, hand] = scales_in(task, floors)
         for p in policies:
             robust[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors)
             area[task, hand, p] = seed_robustness(found[p], sweep_axes(task), floors, relative=False)
@@ -203,8 +215,8 @@ def sweep_markdown(cfg, results):
             "over seeds (with 3 seeds their min and max). Beside it, the share of the policy's normalised inputs at "
             "the running normaliser's clip: high where a feature nearly constant in training moves on the new part. "
             "Left out: a variant whose reference is not built, or whose clean replay does not follow the motion.", ""]
-    tail = ["| task | hand | policy | seeds | robustness [95 %] (per seed) | P(policy > mlp) [95 %] | "
-            "SR over the scales (%) [95 %] (per seed) |", "|---|---|---|---|---|---|---|"]
+    tail = ["| task | hand | policy | seeds | scales in | robustness [95 %] (per seed) | P(policy > mlp) [95 %] | "
+            "SR over the scales (%) [95 %] (per seed) |", "|---|---|---|---|---|---|---|---|"]
     for (task, hand, p), per_seed in robust.items():
         values = list(per_seed.values())
         kept = [v for v in values if math.isfinite(v)]
@@ -213,13 +225,16 @@ def sweep_markdown(cfg, results):
         if p != "mlp" and kept and mlp:
             versus = stats.format_interval(*stats.probability_of_improvement_interval({task: kept}, {task: mlp}),
                                            digits=2, scale=1)
-        tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {seeds_cell(values)} | {versus} | "
+        tail.append(f"| {task} | {hand} | {p} | {len(kept)} of {len(values)} | {spans[task, hand]} | "
+                    f"{seeds_cell(values)} | {versus} | "
                     f"{seeds_cell(list(area[task, hand, p].values()))} |")
     return head + lines + ["Robustness (%): per seed, the area under SR against log(scale) over each scale axis's "
                            "variants that are in, over the log range, relative to the seed's SR at 1.0, averaged "
                            "over the axes (100: as good on every variant as at home; a seed with SR 0 at 1.0 has "
                            "none; above 100: better on the variants than at home). SR over the scales: the same area "
-                           "without dividing by the SR at 1.0, the mean SR over the log range.", ""] + tail + [""]
+                           "without dividing by the SR at 1.0, the mean SR over the log range. Scales in: the span "
+                           "of each axis's area, which differs between hands where other variants are left out, so "
+                           "these numbers compare the policies of one task and hand, not hands.", ""] + tail + [""]
 
 
 def write_sweep_figures(cfg, results):
