@@ -459,7 +459,8 @@ def load_reference(task, hand, recipe="demonstration"):
         try:
             source = load_reference(task, SOURCE_HAND, "clean")
         except ReferenceBuildError as exc:   # say whose reference failed: the label names SOURCE_HAND
-            raise ReferenceBuildError(f"reference of {task.name}/{hand}: retargeted from {SOURCE_HAND}'s, which fails: {exc}") from exc
+            raise ReferenceBuildError(f"reference of {task.name}/{hand}: retargeted from {SOURCE_HAND}'s, "
+                                      f"which fails: {exc}") from exc
         ref = retarget_reference(task, hand, source)
     os.makedirs(CACHE_DIR, exist_ok=True)
     tmp = f"{path}.{os.getpid()}.tmp.npz"

@@ -165,8 +165,8 @@ def scales_in(task, floors):
     area is over that span, so robustness compares policies on one task and hand, not hands."""
     spans = []
     for axis, points in sweep_axes(task).items():
-        xs = [x for x, v in points if not floors[v]["left_out"]]
         if axis != tasks.ERROR_SEED:
+            xs = [x for x, v in points if not floors[v]["left_out"]]   # the task itself (1.0) is always in
             spans.append(f"{axis} {min(xs):g}-{max(xs):g}" if len(xs) > 1 else f"{axis}: none")
     return "; ".join(spans)
 
