@@ -3105,8 +3105,8 @@ def test_sweep_axes_robustness_and_left_out_variants():
     assert sweep_tool.robustness([(0.8, 0.4), (1.0, 0.4), (1.25, 0.4)], relative=False) == pytest.approx(0.4)
     assert sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)], relative=False) == pytest.approx(0.25)   # no home needed
     assert math.isnan(sweep_tool.robustness([(0.8, 0.5), (1.0, 0.0)]))   # nothing at home: no number
-    floors = {v: {"left_out": "x" if v in ("tool_scale=0.7", "object_scale=1.4") or v.startswith("tool_scale=0.7,")
-                  or v.startswith("tool_scale=1.4,") else ""} for _, v in sum(axes.values(), [])}
+    out = {"tool_scale=0.7", "object_scale=1.4", "tool_scale=0.7,object_scale=0.7", "tool_scale=1.4,object_scale=1.4"}
+    floors = {v: {"left_out": "x" if v in out else ""} for _, v in sum(axes.values(), [])}
     assert sweep_tool.scales_in("cut_bread", floors) == ("tool_scale 0.8-1.4; object_scale 0.7-1.25; "
                                                          "tool_scale+object_scale 0.8-1.25")   # the spans that are in
     floors.update({v: {"left_out": "x"} for _, v in axes["tool_scale"] if v})

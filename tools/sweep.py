@@ -147,14 +147,21 @@ def robustness(points, relative=True):
     return float(np.trapezoid(y, x) / (x[-1] - x[0]) / home) if home > 0 and len(points) > 1 else math.nan
 
 
+def scale_points_in(axes, floors):
+    """{scale axis: [(scale, variant)]} of the variants that are in (the error-seed axis has no scale);
+    the task itself (1.0) is always in. The points robustness integrates over and scales_in names."""
+    return {axis: [(x, v) for x, v in points if not floors[v]["left_out"]]
+            for axis, points in axes.items() if axis != tasks.ERROR_SEED}
+
+
 def seed_robustness(per_variant, axes, floors, relative=True):
     """{seed: robustness averaged over the scale axes}, on the variants that are in and that the seed was
     evaluated on; NaN for a seed whose SR at 1.0 is 0 (relative=False: the mean SR over the scales)."""
     out = {}
     for seed in per_variant.get(BASE, {}):
         values = [robustness([(x, per_variant[v][seed]["success"]) for x, v in points
-                              if not floors[v]["left_out"] and seed in per_variant.get(v, {})], relative)
-                  for axis, points in axes.items() if axis != tasks.ERROR_SEED]
+                              if seed in per_variant.get(v, {})], relative)
+                  for points in scale_points_in(axes, floors).values()]
         values = [v for v in values if math.isfinite(v)]   # an axis with no variant in besides the task: none
         out[seed] = float(np.mean(values)) if values else math.nan
     return out
@@ -164,10 +171,9 @@ def scales_in(task, floors):
     """The scales each axis's area spans on the variants that are in: 'tool_scale 0.9-1.4; ...'. The
     area is over that span, so robustness compares policies on one task and hand, not hands."""
     spans = []
-    for axis, points in sweep_axes(task).items():
-        if axis != tasks.ERROR_SEED:
-            xs = [x for x, v in points if not floors[v]["left_out"]]   # the task itself (1.0) is always in
-            spans.append(f"{axis} {min(xs):g}-{max(xs):g}" if len(xs) > 1 else f"{axis}: none")
+    for axis, points in scale_points_in(sweep_axes(task), floors).items():
+        xs = [x for x, _ in points]
+        spans.append(f"{axis} {min(xs):g}-{max(xs):g}" if len(xs) > 1 else f"{axis}: none")
     return "; ".join(spans)
 
 
